@@ -1,0 +1,260 @@
+"""Command-line interface: ``cdl-el [run] [CONFIG] [options]``.
+
+``cdl-el`` alone runs the paper's scenario; run options also work without the verb
+(``cdl-el --urdf arm.urdf --agents 5``). Errors on bad input are one line on stderr,
+exit code 2 (3 for a diverged run, 130 for an interrupted one); ``--debug`` shows the
+traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from . import __version__
+from .errors import CdlError, ConfigError
+
+VERBS = ("run",)
+
+EXIT_OK, EXIT_INPUT, EXIT_DIVERGED, EXIT_INTERRUPTED = 0, 2, 3, 130
+
+
+def _run_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="cdl-el",
+        description="Composite distributed learning and synchronization of robot-arm networks.",
+        epilog="Verbs: run (default). 'cdl-el run --help' lists the run options.",
+    )
+    p.add_argument("config", nargs="?", default=None,
+                   help="scenario TOML file or bundled scenario name (default: paper_2dof)")
+    p.add_argument("--duration", type=float, metavar="SECONDS", help="simulated time [s]")
+    p.add_argument("--out", type=Path, metavar="DIR",
+                   help="run directory (default: runs/<scenario>-<timestamp>)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
+                   help="override a config key, e.g. --set controller.lambda=4 (repeatable)")
+    p.add_argument("--urdf", type=Path, metavar="PATH", help="use N copies of this arm")
+    p.add_argument("--agents", type=int, metavar="N", help="number of agents (with --urdf)")
+    p.add_argument("--reuse", type=Path, metavar="RUN_DIR",
+                   help="load that run's learned models, freeze the weights (no adaptation)")
+    p.add_argument("--controller", choices=("adaptive", "pd"), default=None,
+                   help="'pd': the PD-only baseline (What = 0, no adaptation)")
+    p.add_argument("--no-figures", action="store_true", help="skip writing figures/")
+    p.add_argument("--quiet", action="store_true", help="no progress bar and no summary")
+    p.add_argument("--debug", action="store_true", help="show tracebacks")
+    p.add_argument("--version", action="version", version=f"cdl-el {__version__}")
+    return p
+
+
+def _resolve_config_path(name: str | None) -> Path:
+    from . import config as config_mod
+
+    if name is None:
+        return config_mod.bundled_config_path()
+    path = Path(name)
+    if path.suffix == ".toml" or path.exists():
+        return path
+    return config_mod.bundled_config_path(name)
+
+
+def _apply_cli(raw: dict[str, Any], args: argparse.Namespace) -> None:
+    from . import config as config_mod
+    from .graph import default_edges
+
+    for item in args.overrides:
+        key, value = config_mod.parse_override(item)
+        config_mod.apply_override(raw, key, value)
+    if args.duration is not None:
+        raw.setdefault("simulation", {})["duration"] = args.duration
+    if args.agents is not None and args.agents < 1:
+        raise ConfigError("--agents", f"must be >= 1, got {args.agents}")
+    robots = raw.setdefault("robots", {})
+    old_n = robots.get("agents") or (len(robots["urdf"]) if isinstance(robots.get("urdf"), list)
+                                      else 1)
+    if args.urdf is not None:
+        robots["urdf"] = [str(args.urdf.resolve())]
+        robots["agents"] = args.agents if args.agents is not None else old_n
+    elif args.agents is not None:
+        urdfs = robots.get("urdf", [])
+        urdfs = [urdfs] if isinstance(urdfs, str) else urdfs
+        if len(urdfs) not in (1, args.agents):
+            raise ConfigError("--agents", f"the config lists {len(urdfs)} URDFs; give --urdf "
+                                          "to run N copies of one arm")
+        robots["agents"] = args.agents
+    new_n = robots.get("agents")
+    if new_n is not None and new_n != old_n:
+        # A different number of agents: cycle the initial conditions and use the default
+        # topology unless the config's edges still fit.
+        initial = raw.get("initial", {})
+        for key in ("q", "dq"):
+            rows = initial.get(key)
+            if isinstance(rows, list) and rows and isinstance(rows[0], list):
+                initial[key] = [rows[i % len(rows)] for i in range(new_n)]
+        edges = raw.get("graph", {}).get("edges")
+        if edges is not None and any(max(e[0], e[1]) > new_n for e in edges):
+            raw["graph"]["edges"] = [list(e) for e in default_edges(new_n)]
+        elif edges is not None and new_n > old_n:
+            raw["graph"]["edges"] = [list(e) for e in default_edges(new_n)]
+    if args.controller == "pd":
+        raw.setdefault("controller", {})["mode"] = "pd"
+    if args.reuse is not None:
+        if args.controller == "pd":
+            raise ConfigError("--reuse", "cannot be combined with --controller pd")
+        raw.setdefault("controller", {})["mode"] = "frozen"
+
+
+def _default_out(scenario: str) -> Path:
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    out = Path("runs") / f"{scenario}-{stamp}"
+    k = 1
+    while out.exists():
+        k += 1
+        out = Path("runs") / f"{scenario}-{stamp}-{k}"
+    return out
+
+
+class _StopFlag:
+    """First SIGINT/SIGTERM asks the loop to stop after the current step; a second exits."""
+
+    def __init__(self) -> None:
+        self.requested = False
+        self._old: dict[int, Any] = {}
+
+    def __enter__(self) -> _StopFlag:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            self._old[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for sig, handler in self._old.items():
+            signal.signal(sig, handler)
+
+    def _handle(self, signum: int, frame: object) -> None:
+        if self.requested:
+            sys.stderr.write("\ncdl-el: second interrupt, exiting now\n")
+            raise SystemExit(EXIT_INTERRUPTED)
+        self.requested = True
+        sys.stderr.write("\ncdl-el: interrupt received, finishing the current step "
+                         "(interrupt again to exit at once)\n")
+
+    def __call__(self) -> bool:
+        return self.requested
+
+
+def run(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from . import config as config_mod
+    from . import learned
+    from .results import evaluate, load_learned_models, write_run
+    from .scenario import build
+
+    cfg_path = _resolve_config_path(args.config)
+    raw = config_mod.read_raw(cfg_path)
+    _apply_cli(raw, args)
+    cfg = config_mod.validate(raw, base_dir=cfg_path.parent)
+    scn = build(cfg)
+    mode = cfg["controller"]["mode"]
+    W0 = None
+    if mode == "frozen":
+        if args.reuse is None:
+            raise ConfigError("controller.mode", "'frozen' needs --reuse RUN_DIR")
+        models = load_learned_models(args.reuse, scn.N)
+        for i, model in enumerate(models):
+            learned.check_compatible(model, scn.network, scn.n, scn.robots[i].name,
+                                     f"--reuse {args.reuse}/learned/agent_{i + 1}.npz")
+        W0 = np.stack([m.weights for m in models])
+        cfg["controller"]["reused_from"] = str(Path(args.reuse).resolve())
+    out = args.out if args.out is not None else _default_out(cfg["scenario"]["name"])
+    if out.exists():
+        raise ConfigError("--out", f"'{out}' already exists; choose another directory")
+
+    sim = cfg["simulation"]
+    duration = sim["duration"]
+    bar = None
+    if not args.quiet:
+        from tqdm import tqdm
+
+        bar = tqdm(total=round(duration, 6), unit="s sim", file=sys.stderr,
+                   bar_format="{l_bar}{bar}| {n:.1f}/{total:.0f} s [{elapsed}<{remaining}]")
+    last = [0.0]
+
+    def progress(t: float) -> None:
+        if bar is not None and (t - last[0] >= duration / 200 or t >= duration - 1e-9):
+            bar.update(t - last[0])
+            last[0] = t
+
+    with _StopFlag() as stop:
+        loop = scn.closed_loop(W0=W0, adapt=(mode == "adaptive"))
+        res = loop.run(duration, sim["dt"], scn.record_every, scn.window,
+                       sim["divergence_bound"], progress=progress, should_stop=stop)
+    if bar is not None:
+        bar.close()
+    ev = evaluate(scn, res, mode)
+    write_run(out, scn, ev, figures=not args.no_figures)
+    if not args.quiet:
+        print(summary_table(ev.metrics))
+        print(f"run directory: {out}")
+    if res.status == "diverged":
+        sys.stderr.write(f"cdl-el: error: {res.message}; partial results kept in {out}\n")
+        return EXIT_DIVERGED
+    if res.status == "interrupted":
+        sys.stderr.write(f"cdl-el: {res.message}; partial results kept in {out}\n")
+        return EXIT_INTERRUPTED
+    return EXIT_OK
+
+
+def _fmt(v: Any, spec: str = ".4f") -> str:
+    return "-" if v is None else format(v, spec)
+
+
+def summary_table(metrics: dict[str, Any]) -> str:
+    """Per-agent table: estimator settling, tracking after the transient, learned-H accuracy."""
+    s = metrics["summary"]
+    lines = [
+        f"{metrics['scenario']}  mode={metrics['mode']}  status={metrics['status']}  "
+        f"simulated {metrics['simulated_time']:.1f} s in {metrics['wall_time_s']:.1f} s "
+        f"({metrics['us_per_step']:.1f} us/step)",
+        f"{'agent':>5}  {'est. settle [s]':>15}  {'max |e| t>=' + format(s['transient'], 'g') + 's':>16}"
+        f"  {'rms |e| last 2T':>15}  learned H rel. RMS per joint (on the leader orbit)",
+    ]
+    for a in metrics["agents"]:
+        h = a.get("learned_H_relative_rms")
+        hs = "  ".join(f"{100 * x:5.2f}%" for x in h) if h else "-"
+        lines.append(
+            f"{a['agent']:>5}  {_fmt(a['estimator_settling_time'], '.2f'):>15}  "
+            f"{_fmt(a['tracking_error_max_after_transient']):>16}  "
+            f"{_fmt(a['tracking_error_rms_last_two_periods'], '.2e'):>15}  {hs}")
+    return "\n".join(lines)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``cdl-el`` console script; returns the exit code."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    debug = "--debug" in argv
+    verb = "run"
+    if argv and argv[0] in VERBS:
+        verb = argv.pop(0)
+    try:
+        if verb == "run":
+            args = _run_parser().parse_args(argv)
+            return run(args)
+        raise AssertionError(verb)  # pragma: no cover
+    except CdlError as exc:
+        if debug:
+            raise
+        sys.stderr.write(f"cdl-el: error: {exc}\n")
+        return exc.exit_code
+    except KeyboardInterrupt:
+        if debug:
+            raise
+        sys.stderr.write("cdl-el: interrupted\n")
+        return EXIT_INTERRUPTED
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

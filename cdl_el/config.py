@@ -1,0 +1,385 @@
+"""Scenario configuration: TOML in, a validated and fully resolved dict out.
+
+Every key is declared in :data:`SCHEMA` with its type and default. Unknown keys (with
+the closest valid one suggested), wrong types, wrong shapes and out-of-range values
+raise :class:`~cdl_el.errors.ConfigError` naming the dotted key. Shapes that depend on
+the robots (A0 is 2n x 2n, one initial condition per agent) are checked in
+:mod:`cdl_el.scenario`, once the robots are loaded.
+
+Relative URDF paths are resolved against the directory of the config file, so the
+resolved config written into a run directory is self-contained.
+"""
+
+from __future__ import annotations
+
+import copy
+import difflib
+import math
+import sys
+from collections.abc import Callable, Mapping
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from .errors import ConfigError
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+#: Name of the bundled paper scenario.
+DEFAULT_SCENARIO = "paper_2dof"
+
+# --- value checkers -----------------------------------------------------------------------
+Checker = Callable[[str, Any], Any]
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _number(v: Any, key: str) -> float:
+    if not _is_number(v):
+        raise ConfigError(key, f"must be a number, got {type(v).__name__} {v!r}")
+    if not math.isfinite(v):
+        raise ConfigError(key, f"must be finite, got {v!r}")
+    return float(v)
+
+
+def real(lo: float | None = None, hi: float | None = None, *, strict_lo: bool = False) -> Checker:
+    """A finite float, optionally bounded."""
+
+    def check(key: str, v: Any) -> float:
+        x = _number(v, key)
+        if lo is not None and (x < lo or (strict_lo and x == lo)):
+            raise ConfigError(key, f"must be {'>' if strict_lo else '>='} {lo:g}, got {x:g}")
+        if hi is not None and x > hi:
+            raise ConfigError(key, f"must be <= {hi:g}, got {x:g}")
+        return x
+
+    return check
+
+
+def integer(lo: int | None = None) -> Checker:
+    def check(key: str, v: Any) -> int:
+        if isinstance(v, bool) or not isinstance(v, int):
+            raise ConfigError(key, f"must be an integer, got {type(v).__name__} {v!r}")
+        if lo is not None and v < lo:
+            raise ConfigError(key, f"must be >= {lo}, got {v}")
+        return int(v)
+
+    return check
+
+
+def string(choices: tuple[str, ...] | None = None) -> Checker:
+    def check(key: str, v: Any) -> str:
+        if not isinstance(v, str):
+            raise ConfigError(key, f"must be a string, got {type(v).__name__} {v!r}")
+        if choices is not None and v not in choices:
+            raise ConfigError(key, f"must be one of {', '.join(choices)}; got {v!r}")
+        return v
+
+    return check
+
+
+def real_or_list(lo: float | None = None, *, strict_lo: bool = False) -> Checker:
+    """A number or a non-empty list of numbers (per joint or per dimension)."""
+    scalar = real(lo, strict_lo=strict_lo)
+
+    def check(key: str, v: Any) -> float | list[float]:
+        if isinstance(v, list):
+            if not v:
+                raise ConfigError(key, "must not be an empty list")
+            return [scalar(f"{key}[{i}]", x) for i, x in enumerate(v)]
+        return scalar(key, v)
+
+    return check
+
+
+def vector() -> Checker:
+    def check(key: str, v: Any) -> list[float]:
+        if not isinstance(v, list) or not v:
+            raise ConfigError(key, f"must be a non-empty list of numbers, got {v!r}")
+        return [_number(x, f"{key}[{i}]") for i, x in enumerate(v)]
+
+    return check
+
+
+def matrix() -> Checker:
+    """A rectangular list of lists of numbers."""
+
+    def check(key: str, v: Any) -> list[list[float]]:
+        if not isinstance(v, list) or not v or not all(isinstance(row, list) for row in v):
+            raise ConfigError(key, "must be a non-empty list of rows (a list of lists of numbers)")
+        rows = [[_number(x, f"{key}[{i}][{j}]") for j, x in enumerate(row)]
+                for i, row in enumerate(v)]
+        if len({len(r) for r in rows}) != 1 or not rows[0]:
+            raise ConfigError(key, f"rows must all have the same non-zero length, got "
+                                   f"{[len(r) for r in rows]}")
+        return rows
+
+    return check
+
+
+def vector_or_matrix() -> Checker:
+    """One vector shared by all agents, or one row per agent."""
+    vec, mat = vector(), matrix()
+
+    def check(key: str, v: Any) -> list:
+        if isinstance(v, list) and v and all(isinstance(x, list) for x in v):
+            return mat(key, v)
+        return vec(key, v)
+
+    return check
+
+
+def edges() -> Checker:
+    def check(key: str, v: Any) -> list[list[float]]:
+        if not isinstance(v, list):
+            raise ConfigError(key, "must be a list of [source, target, weight] triples")
+        out = []
+        for k, e in enumerate(v):
+            if not isinstance(e, list) or len(e) not in (2, 3):
+                raise ConfigError(f"{key}[{k}]", f"must be [source, target] or "
+                                                 f"[source, target, weight], got {e!r}")
+            src = integer(0)(f"{key}[{k}][0]", e[0])
+            dst = integer(0)(f"{key}[{k}][1]", e[1])
+            w = _number(e[2], f"{key}[{k}][2]") if len(e) == 3 else 1.0
+            out.append([src, dst, w])
+        return out
+
+    return check
+
+
+def path_list() -> Checker:
+    def check(key: str, v: Any) -> list[str]:
+        if isinstance(v, str):
+            return [v]
+        if not isinstance(v, list) or not v or not all(isinstance(x, str) for x in v):
+            raise ConfigError(key, "must be a URDF path or a non-empty list of URDF paths")
+        return list(v)
+
+    return check
+
+
+def window() -> Checker:
+    def check(key: str, v: Any) -> list[float] | None:
+        if isinstance(v, str) and v == "last_third":
+            return None
+        if not isinstance(v, list) or len(v) != 2:
+            raise ConfigError(key, f"must be [t_a, t_b] in seconds or \"last_third\", got {v!r}")
+        a, b = (_number(x, f"{key}[{i}]") for i, x in enumerate(v))
+        if not 0 <= a < b:
+            raise ConfigError(key, f"needs 0 <= t_a < t_b, got [{a:g}, {b:g}]")
+        return [a, b]
+
+    return check
+
+
+# --- the schema ---------------------------------------------------------------------------
+#: section -> key -> (checker, default). A default of ``REQUIRED`` must be given.
+REQUIRED = object()
+
+SCHEMA: dict[str, dict[str, tuple[Checker, Any]]] = {
+    "scenario": {
+        "name": (string(), "custom"),
+        "description": (string(), ""),
+    },
+    "robots": {
+        "urdf": (path_list(), REQUIRED),
+        "agents": (integer(1), None),
+    },
+    "leader": {
+        "A0": (matrix(), REQUIRED),
+        "chi0": (vector(), REQUIRED),
+    },
+    "graph": {
+        "edges": (edges(), None),
+    },
+    "estimator": {
+        "beta1": (real(0.0, strict_lo=True), 1.0),
+        "beta2": (real(0.0, strict_lo=True), 1.0),
+    },
+    "controller": {
+        "mode": (string(("adaptive", "frozen", "pd")), "adaptive"),
+        "lambda": (real(0.0, strict_lo=True), 2.0),
+        "K": (real_or_list(0.0, strict_lo=True), 10.0),
+        "Gamma": (real(0.0, strict_lo=True), 10.0),
+        "sigma": (real(0.0), 0.001),
+        "reference_velocity": (string(("estimator_derivative", "xhat2")), "estimator_derivative"),
+    },
+    "network": {
+        "nodes": (integer(2), 4),
+        "lower": (real_or_list(), -1.2),
+        "upper": (real_or_list(), 1.2),
+        "eta": (real_or_list(0.0, strict_lo=True), 0.8),
+    },
+    "initial": {
+        "q": (vector_or_matrix(), None),
+        "dq": (vector_or_matrix(), None),
+    },
+    "simulation": {
+        "duration": (real(0.0, strict_lo=True), 300.0),
+        "dt": (real(0.0, strict_lo=True), 1e-3),
+        "record_rate": (real(0.0, strict_lo=True), 100.0),
+        "seed": (integer(0), 0),
+        "divergence_bound": (real(0.0, strict_lo=True), 1e3),
+    },
+    "learning": {
+        "window": (window(), "last_third"),
+    },
+    "metrics": {
+        "settling_threshold": (real(0.0, strict_lo=True), 1e-3),
+        "transient": (real(0.0), 50.0),
+    },
+}
+
+
+def _suggest(name: str, options: list[str]) -> str:
+    close = difflib.get_close_matches(name, options, n=1, cutoff=0.5)
+    return f"; did you mean '{close[0]}'?" if close else f"; valid keys: {', '.join(options)}"
+
+
+def validate(raw: Mapping[str, Any], base_dir: Path | None = None) -> dict[str, Any]:
+    """Check ``raw`` against :data:`SCHEMA`, fill in defaults, resolve URDF paths.
+
+    Args:
+        raw: The parsed TOML document.
+        base_dir: Directory relative URDF paths are taken from (the config file's).
+
+    Returns:
+        A new, fully resolved config dict (no missing keys).
+    """
+    if not isinstance(raw, Mapping):
+        raise ConfigError("", "the config must be a TOML table")
+    out: dict[str, Any] = {}
+    for section in raw:
+        if section not in SCHEMA:
+            raise ConfigError(str(section), "unknown section" + _suggest(str(section),
+                                                                         list(SCHEMA)))
+    for section, fields in SCHEMA.items():
+        given = raw.get(section, {})
+        if not isinstance(given, Mapping):
+            raise ConfigError(section, f"must be a table, got {type(given).__name__}")
+        for key in given:
+            if key not in fields:
+                raise ConfigError(f"{section}.{key}", "unknown key" + _suggest(str(key),
+                                                                             list(fields)))
+        resolved = {}
+        for key, (check, default) in fields.items():
+            dotted = f"{section}.{key}"
+            if key in given:
+                resolved[key] = check(dotted, given[key])
+            elif default is REQUIRED:
+                raise ConfigError(dotted, "is required")
+            else:
+                resolved[key] = copy.deepcopy(default)
+        out[section] = resolved
+    if out["learning"]["window"] == "last_third":
+        out["learning"]["window"] = None
+    base = Path(base_dir) if base_dir is not None else Path.cwd()
+    out["robots"]["urdf"] = [str((base / p).resolve()) if not Path(p).is_absolute() else p
+                             for p in out["robots"]["urdf"]]
+    _check_consistency(out)
+    return out
+
+
+def _check_consistency(cfg: dict[str, Any]) -> None:
+    """Cross-key checks that need no robot model."""
+    urdfs, agents = cfg["robots"]["urdf"], cfg["robots"]["agents"]
+    if agents is None:
+        cfg["robots"]["agents"] = len(urdfs)
+    elif len(urdfs) not in (1, agents):
+        raise ConfigError("robots.agents", f"is {agents} but robots.urdf lists {len(urdfs)} "
+                                           "files; give one URDF, or one per agent")
+    sim = cfg["simulation"]
+    stride = 1.0 / (sim["record_rate"] * sim["dt"])
+    if stride < 1 - 1e-9 or abs(stride - round(stride)) > 1e-6 * stride:
+        raise ConfigError("simulation.record_rate", f"1 / (record_rate * dt) = {stride:g} "
+                                                    "must be a whole number of steps")
+    steps = sim["duration"] / sim["dt"]
+    if abs(steps - round(steps)) > 1e-6 * steps:
+        raise ConfigError("simulation.duration", "must be a whole number of steps dt")
+    win = cfg["learning"]["window"]
+    if win is not None and win[1] > sim["duration"] + 1e-9:
+        raise ConfigError("learning.window", f"[{win[0]:g}, {win[1]:g}] ends after the run "
+                                             f"(duration {sim['duration']:g} s)")
+
+
+def load(path: str | Path) -> dict[str, Any]:
+    """Read and validate a TOML config file."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError("", f"config file '{path}' does not exist")
+    try:
+        raw = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError("", f"config file '{path}' is not valid TOML: {exc}") from None
+    except UnicodeDecodeError:
+        raise ConfigError("", f"config file '{path}' is not UTF-8 text") from None
+    return validate(raw, base_dir=path.parent)
+
+
+def bundled_config_path(name: str = DEFAULT_SCENARIO) -> Path:
+    """Path of a scenario shipped inside the package (``cdl_el/data/configs/NAME.toml``)."""
+    path = Path(str(resources.files("cdl_el") / "data" / "configs" / f"{name}.toml"))
+    if not path.is_file():
+        raise ConfigError("", f"no bundled scenario '{name}'; available: "
+                              f"{', '.join(bundled_scenarios())}")
+    return path
+
+
+def bundled_scenarios() -> list[str]:
+    folder = Path(str(resources.files("cdl_el") / "data" / "configs"))
+    return sorted(p.stem for p in folder.glob("*.toml"))
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """``KEY=VALUE`` from ``--set``: the value is parsed as a TOML value, else a string."""
+    if "=" not in text:
+        raise ConfigError("", f"--set expects KEY=VALUE, got '{text}'")
+    key, value = text.split("=", 1)
+    key = key.strip()
+    try:
+        parsed = tomllib.loads(f"v = {value.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        parsed = value.strip()
+    return key, parsed
+
+
+def apply_override(raw: dict[str, Any], key: str, value: Any) -> None:
+    """Set dotted ``key`` (``section.name``) in a raw config dict."""
+    parts = key.split(".")
+    if len(parts) != 2 or not all(parts):
+        raise ConfigError(key, "--set keys are 'section.key', e.g. controller.lambda")
+    section, name = parts
+    if section not in SCHEMA:
+        raise ConfigError(key, "unknown section" + _suggest(section, list(SCHEMA)))
+    if name not in SCHEMA[section]:
+        raise ConfigError(key, "unknown key" + _suggest(name, list(SCHEMA[section])))
+    raw.setdefault(section, {})[name] = value
+
+
+def read_raw(path: str | Path) -> dict[str, Any]:
+    """Parse a TOML file without validating it (for applying overrides first)."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError("", f"config file '{path}' does not exist")
+    try:
+        return tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError("", f"config file '{path}' is not valid TOML: {exc}") from None
+    except UnicodeDecodeError:
+        raise ConfigError("", f"config file '{path}' is not UTF-8 text") from None
+
+
+def to_toml(cfg: Mapping[str, Any]) -> str:
+    """Serialise a resolved config (``None`` values are omitted, meaning 'default')."""
+    import tomli_w
+
+    def strip(d: Mapping[str, Any]) -> dict[str, Any]:
+        return {k: (strip(v) if isinstance(v, Mapping) else v)
+                for k, v in d.items() if v is not None}
+
+    return tomli_w.dumps(strip(cfg))

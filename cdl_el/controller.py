@@ -1,0 +1,86 @@
+"""Layer 2: the decentralised deterministic-learning controller (SPEC section 4).
+
+Each agent uses only its own q, q' and its own estimator state:
+
+    e_i   = q_i - xhat_i1
+    qr_i' = v_i - lambda e_i,       v_i = d/dt xhat_i1  (or xhat_i2, the variant)
+    r_i   = q_i' - qr_i'
+    tau_i = What_i^T S(Z_i) - K r_i,          Z_i = (q_i, q_i')
+    What_i' = -Gamma (S(Z_i) r_i^T + sigma What_i)        (one column per joint)
+
+Units: q [rad], q' [rad/s], tau [N m], K [N m s/rad], lambda [1/s].
+``adapt = False`` freezes What (reuse of a learned model, or the PD baseline with What = 0).
+This module is part of the learner: it never sees the plant.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+from numpy.typing import NDArray
+
+from .rbf import lattice_features
+
+
+@njit(cache=True)
+def control_law(
+    q: NDArray,
+    dq: NDArray,
+    chihat: NDArray,
+    dchihat: NDArray,
+    W: NDArray,
+    grid: NDArray,
+    inv_eta2: NDArray,
+    lam: float,
+    K: NDArray,
+    Gamma: float,
+    sigma: float,
+    adapt: bool,
+    use_xhat2: bool,
+    S: NDArray,
+    tau: NDArray,
+    dW: NDArray,
+    e: NDArray,
+    r: NDArray,
+    y: NDArray,
+) -> None:
+    """All agents' control torques and weight derivatives.
+
+    Args:
+        q, dq: (N, n) joint positions and velocities.
+        chihat, dchihat: (N, 2n) estimator state and its derivative (layer 1).
+        W: (N, n, P) network weights, one row of P per joint (What_i^T, row j = What_ij).
+        grid, inv_eta2: the lattice (see :func:`cdl_el.rbf.lattice_features`).
+        lam, K, Gamma, sigma: gains; K is the (n,) diagonal of the feedback matrix.
+        adapt: integrate the weights (False: dW = 0).
+        use_xhat2: take xhat_i2 instead of d/dt xhat_i1 as the reference velocity.
+        S: (N, P) feature buffer (output).
+        tau, e, r, y: (N, n) outputs: torque, position error, filtered error, W^T S.
+        dW: (N, n, P) output: weight derivatives.
+    """
+    N, n = q.shape
+    P = W.shape[2]
+    z = np.empty(2 * n)
+    for i in range(N):
+        for j in range(n):
+            z[j] = q[i, j]
+            z[n + j] = dq[i, j]
+        lattice_features(z, grid, inv_eta2, S[i])
+        for j in range(n):
+            v = chihat[i, n + j] if use_xhat2 else dchihat[i, j]
+            e[i, j] = q[i, j] - chihat[i, j]
+            r[i, j] = dq[i, j] - (v - lam * e[i, j])
+        # W is stored (N, n, P): the neuron index is contiguous, so these loops vectorise.
+        for j in range(n):
+            acc = 0.0
+            for p in range(P):
+                acc += W[i, j, p] * S[i, p]
+            y[i, j] = acc
+            tau[i, j] = acc - K[j] * r[i, j]
+            if adapt:
+                rj = r[i, j]
+                for p in range(P):
+                    dW[i, j, p] = -Gamma * (S[i, p] * rj + sigma * W[i, j, p])
+            else:
+                for p in range(P):
+                    dW[i, j, p] = 0.0

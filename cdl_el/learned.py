@@ -1,0 +1,139 @@
+"""The learned model of one agent: ``Hhat(q, q') = Wbar^T S(Z)``, saved and reloaded.
+
+File format ``learned/agent_<i>.npz`` (format version :data:`FORMAT_VERSION`), in raw
+units so that any tool with NumPy can evaluate it:
+
+    centers (P, d)      RBF centres, d = 2n, Z = concat(q, dq)  [rad, rad/s]
+    eta                 widths, broadcastable to (P, d) (scalar, (d,), (P, 1) or (P, d))
+    weights (P, n)      Wbar: column j predicts joint j's torque [N m]
+    input               the string "q,dq"
+    S_k(Z) = exp(-sum_d ((Z_d - centers_kd) / eta_kd)^2),  Hhat(Z) = weights^T S(Z)
+
+plus metadata: ``format_version``, ``robot`` (URDF robot name), ``urdf``, ``dof``,
+``agent``, ``window`` ([t_a, t_b] of the average), ``network`` (``"lattice"``),
+``nodes``, ``lower``, ``upper``.
+
+Learner side: this module never imports the plant.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from .errors import LearnedModelError
+from .rbf import LatticeRBF, gaussian_features
+
+FORMAT_VERSION = 1
+INPUT_LAYOUT = "q,dq"
+
+
+@dataclass
+class LearnedModel:
+    """A saved Hhat of one agent (see module docstring for the meaning of each field)."""
+
+    centers: NDArray
+    eta: NDArray
+    weights: NDArray
+    robot: str = ""
+    urdf: str = ""
+    agent: int = 0
+    window: tuple[float, float] = (0.0, 0.0)
+    network: str = "lattice"
+    meta: dict = field(default_factory=dict)
+    input: str = INPUT_LAYOUT
+    format_version: int = FORMAT_VERSION
+
+    @property
+    def dof(self) -> int:
+        return self.weights.shape[1]
+
+    @property
+    def num_neurons(self) -> int:
+        return self.weights.shape[0]
+
+    def evaluate(self, q: ArrayLike, dq: ArrayLike) -> NDArray:
+        """Hhat(q, dq) for (T, n) or (n,) inputs [N m]."""
+        Z = np.concatenate([np.asarray(q, dtype=float), np.asarray(dq, dtype=float)], axis=-1)
+        return gaussian_features(Z, self.centers, self.eta) @ self.weights
+
+    def save(self, path: str | Path) -> None:
+        np.savez(
+            path, centers=self.centers, eta=self.eta, weights=self.weights,
+            input=np.array(self.input), format_version=np.array(self.format_version),
+            robot=np.array(self.robot), urdf=np.array(self.urdf), dof=np.array(self.dof),
+            agent=np.array(self.agent), window=np.array(self.window, dtype=float),
+            network=np.array(self.network),
+            **{k: np.asarray(v) for k, v in self.meta.items()},
+        )
+
+
+def from_lattice(network: LatticeRBF, weights: NDArray, **meta) -> LearnedModel:
+    """A learned model of a lattice network with weights (P, n)."""
+    extra = {"nodes": network.nodes, "lower": network.lower, "upper": network.upper}
+    return LearnedModel(centers=network.centers(), eta=network.eta.copy(),
+                        weights=np.asarray(weights, dtype=float), meta=extra, **meta)
+
+
+def load(path: str | Path) -> LearnedModel:
+    """Read ``agent_<i>.npz``; raises :class:`LearnedModelError` on a bad or unknown file."""
+    path = Path(path)
+    if not path.is_file():
+        raise LearnedModelError(f"learned model '{path}' does not exist")
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            data = {k: f[k] for k in f.files}
+    except Exception as exc:
+        raise LearnedModelError(f"learned model '{path}' is not a readable .npz: {exc}") from None
+    version = int(data.get("format_version", 0))
+    if version > FORMAT_VERSION:
+        raise LearnedModelError(f"learned model '{path}' has format version {version}, newer "
+                                f"than this cdl-el reads ({FORMAT_VERSION}); upgrade cdl-el")
+    for key in ("centers", "eta", "weights"):
+        if key not in data:
+            raise LearnedModelError(f"learned model '{path}' lacks the field '{key}'")
+    layout = str(data.get("input", INPUT_LAYOUT))
+    if layout != INPUT_LAYOUT:
+        raise LearnedModelError(f"learned model '{path}' has input layout '{layout}'; "
+                                f"only '{INPUT_LAYOUT}' is supported")
+    centers, weights = data["centers"].astype(float), data["weights"].astype(float)
+    if centers.ndim != 2 or weights.ndim != 2 or centers.shape[0] != weights.shape[0]:
+        raise LearnedModelError(f"learned model '{path}': centers {centers.shape} and weights "
+                                f"{weights.shape} must be (P, d) and (P, n)")
+    if centers.shape[1] != 2 * weights.shape[1]:
+        raise LearnedModelError(f"learned model '{path}': input dimension {centers.shape[1]} "
+                                f"is not 2 x dof = {2 * weights.shape[1]}")
+    known = {"centers", "eta", "weights", "input", "format_version", "robot", "urdf", "dof",
+             "agent", "window", "network"}
+    return LearnedModel(
+        centers=centers, eta=data["eta"].astype(float), weights=weights,
+        robot=str(data.get("robot", "")), urdf=str(data.get("urdf", "")),
+        agent=int(data.get("agent", 0)),
+        window=tuple(np.asarray(data.get("window", (0.0, 0.0)), dtype=float).tolist()),
+        network=str(data.get("network", "lattice")), input=layout, format_version=version,
+        meta={k: v for k, v in data.items() if k not in known},
+    )
+
+
+def check_compatible(model: LearnedModel, network: LatticeRBF, dof: int, robot: str,
+                     source: str) -> None:
+    """Refuse to reuse ``model`` in a run whose network, DOF or robot differs (names the field)."""
+    if model.dof != dof:
+        raise LearnedModelError(f"{source}: field 'dof' is {model.dof} but the run's robots "
+                                f"have {dof} joints")
+    if model.num_neurons != network.num_neurons or model.centers.shape[1] != network.dim:
+        raise LearnedModelError(
+            f"{source}: field 'centers' has shape {model.centers.shape}, the run's network "
+            f"has ({network.num_neurons}, {network.dim}); use the same [network] settings")
+    if not np.allclose(model.centers, network.centers(), atol=1e-12):
+        raise LearnedModelError(f"{source}: field 'centers' differs from the run's lattice; "
+                                "use the same network.nodes/lower/upper")
+    if not np.allclose(np.broadcast_to(model.eta, model.centers.shape),
+                       np.broadcast_to(network.eta, model.centers.shape)):
+        raise LearnedModelError(f"{source}: field 'eta' differs from network.eta of the run")
+    if model.robot and robot and model.robot != robot:
+        raise LearnedModelError(f"{source}: field 'robot' is '{model.robot}' but this agent "
+                                f"is '{robot}'; reuse a run of the same robots")

@@ -1,0 +1,104 @@
+"""The ground-truth plant: N arms integrated with Pinocchio's ABA (hidden from the learner).
+
+    M_i(q) q'' + C_i(q, q') q' + g_i(q) = tau_i      =>      q'' = aba(model_i, q, q', tau)
+
+All N arms are also merged into one Pinocchio model with N independent kinematic trees
+(:func:`pinocchio.appendModel`), so one ``aba`` call serves every agent: the same
+equations, a third of the Python overhead.
+
+The true ``H_i = M_i qr'' + C_i qr' + g_i`` is computed here for evaluation only.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import pinocchio as pin
+from numpy.typing import NDArray
+
+from .errors import RobotError
+from .robots import Robot
+
+
+def _prefixed(model: pin.Model, prefix: str) -> pin.Model:
+    """A copy of ``model`` whose joint and frame names carry ``prefix`` (for appendModel)."""
+    model = pin.Model(model)
+    for j in range(1, model.njoints):
+        model.names[j] = prefix + model.names[j]
+    for k in range(model.nframes):
+        frame = model.frames[k]
+        frame.name = prefix + frame.name
+        model.frames[k] = frame
+    return model
+
+
+class Plant:
+    """N arms with the same number of joints n.
+
+    Args:
+        robots: One :class:`~cdl_el.robots.Robot` per agent.
+    """
+
+    def __init__(self, robots: Sequence[Robot]) -> None:
+        if not robots:
+            raise RobotError("the network needs at least one robot")
+        dofs = {r.dof for r in robots}
+        if len(dofs) != 1:
+            detail = ", ".join(f"agent {i + 1}: {r.dof}" for i, r in enumerate(robots))
+            raise RobotError(f"all agents must have the same number of joints, got {detail}")
+        self.robots = list(robots)
+        self.N = len(robots)
+        self.n = robots[0].dof
+        self.models = [r.model for r in robots]
+        self.datas = [m.createData() for m in self.models]
+        merged = _prefixed(self.models[0], "agent1/")
+        for i, m in enumerate(self.models[1:], start=2):
+            merged = pin.appendModel(merged, _prefixed(m, f"agent{i}/"), 0, pin.SE3.Identity())
+        self.merged = merged
+        self.merged_data = merged.createData()
+
+    def acceleration(self, q: NDArray, dq: NDArray, tau: NDArray) -> NDArray:
+        """q'' of all agents, flat (N n,), from flat q, q', tau via one merged ABA call."""
+        return pin.aba(self.merged, self.merged_data, q, dq, tau)
+
+    def acceleration_per_agent(self, q: NDArray, dq: NDArray, tau: NDArray) -> NDArray:
+        """q'' (N, n) from (N, n) inputs, one ABA call per agent (reference path)."""
+        return np.stack(
+            [pin.aba(m, d, q[i], dq[i], tau[i]) for i, (m, d) in
+             enumerate(zip(self.models, self.datas))]
+        )
+
+    def mass_matrix(self, agent: int, q: NDArray) -> NDArray:
+        """M_i(q) (n, n), symmetrised (CRBA fills only the upper triangle); agent is 0-based."""
+        M = pin.crba(self.models[agent], self.datas[agent], q)
+        return np.triu(M) + np.triu(M, 1).T
+
+    def coriolis_matrix(self, agent: int, q: NDArray, dq: NDArray) -> NDArray:
+        """C_i(q, q') with M' - 2C skew-symmetric."""
+        return pin.computeCoriolisMatrix(self.models[agent], self.datas[agent], q, dq).copy()
+
+    def gravity(self, agent: int, q: NDArray) -> NDArray:
+        return pin.computeGeneralizedGravity(self.models[agent], self.datas[agent], q).copy()
+
+    def true_H(self, q: NDArray, dq: NDArray, dqr: NDArray, ddqr: NDArray) -> NDArray:
+        """H = M(q) qr'' + C(q, q') qr' + g(q) for samples (..., N, n); same shape out."""
+        q, dq, dqr, ddqr = (np.asarray(a, dtype=float) for a in (q, dq, dqr, ddqr))
+        shape = q.shape
+        flat = [a.reshape(-1, self.N, self.n) for a in (q, dq, dqr, ddqr)]
+        out = np.empty_like(flat[0])
+        for t in range(out.shape[0]):
+            for i in range(self.N):
+                qi, dqi = flat[0][t, i], flat[1][t, i]
+                out[t, i] = (
+                    self.mass_matrix(i, qi) @ flat[3][t, i]
+                    + self.coriolis_matrix(i, qi, dqi) @ flat[2][t, i]
+                    + self.gravity(i, qi)
+                )
+        return out.reshape(shape)
+
+    def inverse_dynamics(self, agent: int, q: NDArray, dq: NDArray, ddq: NDArray) -> NDArray:
+        """RNEA tau = M q'' + C q' + g for samples (T, n) of one agent (0-based)."""
+        q, dq, ddq = (np.atleast_2d(np.asarray(a, dtype=float)) for a in (q, dq, ddq))
+        m, d = self.models[agent], self.datas[agent]
+        return np.stack([pin.rnea(m, d, q[t], dq[t], ddq[t]).copy() for t in range(len(q))])

@@ -1,0 +1,124 @@
+"""The paper's figures 3-6 and the estimator errors, as PNG files (matplotlib, Agg)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from .results import Evaluation
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def write_figures(folder: Path, ev: Evaluation) -> list[Path]:
+    """Write fig3..fig6 and the estimator errors into ``folder``; returns the paths."""
+    plt = _plt()
+    folder.mkdir(parents=True, exist_ok=True)
+    tr = ev.trajectory
+    t = tr["t"]
+    N, n = tr["q"].shape[1], tr["q"].shape[2]
+    colors = plt.cm.tab10(np.arange(N) % 10)
+    paths = []
+
+    def save(fig, name):
+        path = folder / name
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        paths.append(path)
+
+    # Fig. 3: tracking error per agent.
+    err = np.linalg.norm(tr["q"] - tr["q_leader"][:, None, :], axis=2)
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    for i in range(N):
+        axes[0].plot(t, err[:, i], color=colors[i], lw=1, label=f"agent {i + 1}")
+        axes[1].semilogy(t, np.maximum(err[:, i], 1e-12), color=colors[i], lw=1)
+    axes[0].set_xlim(t[0], min(t[-1], 20.0))
+    axes[0].set(xlabel="time [s]", ylabel=r"$|q_i - x_{01}|$ [rad]",
+                title="Tracking error (first 20 s)")
+    axes[1].set(xlabel="time [s]", ylabel=r"$|q_i - x_{01}|$ [rad]",
+                title="Tracking error (log scale)")
+    axes[0].legend(fontsize=8)
+    for ax in axes:
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    save(fig, "fig3_tracking_error.png")
+
+    # Fig. 4: joint angles vs estimator vs leader.
+    fig, axes = plt.subplots(n, 1, figsize=(11, 2.6 * n), sharex=True, squeeze=False)
+    shown = t <= min(t[-1], 20.0)
+    for j in range(n):
+        ax = axes[j, 0]
+        for i in range(N):
+            ax.plot(t[shown], tr["q"][shown, i, j], color=colors[i], lw=1,
+                    label=f"agent {i + 1} $q$" if j == 0 else None)
+            ax.plot(t[shown], tr["xhat1"][shown, i, j], color=colors[i], lw=0.8, ls=":")
+        ax.plot(t[shown], tr["q_leader"][shown, j], color="k", lw=1.6, ls="--", label="leader")
+        ax.set_ylabel(f"joint {j + 1} [rad]")
+        ax.grid(alpha=0.3)
+    axes[0, 0].set_title(r"Joint angles (solid), estimator $\hat{x}_{i1}$ (dotted), leader (dashed)")
+    axes[0, 0].legend(fontsize=7, ncol=min(N + 1, 6))
+    axes[-1, 0].set_xlabel("time [s]")
+    fig.tight_layout()
+    save(fig, "fig4_joint_tracking.png")
+
+    # Fig. 5: NN weight convergence (norm of each joint's weight vector).
+    fig, axes = plt.subplots(1, n, figsize=(5.5 * n, 4), squeeze=False)
+    for j in range(n):
+        ax = axes[0, j]
+        for i in range(N):
+            ax.plot(t, tr["W_norm"][:, i, j], color=colors[i], lw=1, label=f"agent {i + 1}")
+        ax.set(xlabel="time [s]", ylabel=rf"$\|\hat W_{{i{j + 1}}}\|$",
+               title=f"NN weights, joint {j + 1}")
+        ax.grid(alpha=0.3)
+    axes[0, 0].legend(fontsize=8)
+    fig.tight_layout()
+    save(fig, "fig5_weight_convergence.png")
+
+    # Fig. 6: learned Hhat (saved Wbar, on the leader's orbit) vs the true H (RNEA).
+    if ev.orbit:
+        to, Hh, Ht = ev.orbit["t"], ev.orbit["H_hat"], ev.orbit["H_rnea"]
+        last = to >= to[-1] - 4 * np.pi
+        fig, axes = plt.subplots(N, n, figsize=(5.5 * n, 1.9 * N + 0.6), sharex=True,
+                                 squeeze=False)
+        for i in range(N):
+            for j in range(n):
+                ax = axes[i, j]
+                ax.plot(to[last], Ht[last, i, j], color="k", lw=1.5, label="true H (RNEA)")
+                ax.plot(to[last], Hh[last, i, j], color=colors[i], lw=1.1, ls="--",
+                        label=r"learned $\bar W^T S$")
+                ax.set_ylabel(f"agent {i + 1}\nH{j + 1} [N m]", fontsize=8)
+                ax.grid(alpha=0.3)
+        axes[0, 0].legend(fontsize=7)
+        for j in range(n):
+            axes[-1, j].set_xlabel("time [s]")
+        fig.suptitle("Learned dynamics on the leader's orbit (last two periods)")
+        fig.tight_layout()
+        save(fig, "fig6_learned_dynamics.png")
+
+    # Estimator errors (Theorem 1).
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    for i in range(N):
+        axes[0].semilogy(t, np.maximum(tr["chi_error"][:, i], 1e-16), color=colors[i], lw=1,
+                         label=f"agent {i + 1}")
+        axes[1].semilogy(t, np.maximum(tr["A_error"][:, i], 1e-16), color=colors[i], lw=1)
+    axes[0].set(xlabel="time [s]", ylabel=r"$|\hat\chi_i - \chi_0|$",
+                title="Estimator state error")
+    axes[1].set(xlabel="time [s]", ylabel=r"$\|\hat A_i - A_0\|_F$",
+                title="Estimator matrix error")
+    axes[0].legend(fontsize=8)
+    for ax in axes:
+        ax.grid(alpha=0.3, which="both")
+        ax.set_xlim(t[0], min(t[-1], 40.0))
+    fig.tight_layout()
+    save(fig, "estimator_errors.png")
+    return paths

@@ -1,0 +1,232 @@
+"""Evaluation of a finished run and the run directory that holds it.
+
+Run directory layout (written under a temporary name, renamed when complete):
+
+    config.toml          the fully resolved config
+    metrics.json         summary figures, status, versions, seed, command line
+    trajectory.npz       recorded signals (see :data:`TRAJECTORY_KEYS`)
+    learned/agent_<i>.npz  the learned model of agent i (:mod:`cdl_el.learned`)
+    figures/*.png        the paper's figures 3-6 and the estimator errors
+
+The true H is computed here, after the run, from the recorded states (evaluation only).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import shutil
+import sys
+from dataclasses import dataclass
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from . import config as config_mod
+from . import learned
+from .errors import RunDirectoryError
+from .scenario import Scenario
+from .simulator import SimulationResult
+
+METRICS_FORMAT_VERSION = 1
+
+#: Arrays in trajectory.npz: (T,) times, (T, n) leader reference, (T, N, n) per agent,
+#: (T, N) estimator errors.
+TRAJECTORY_KEYS = (
+    "t", "q", "dq", "q_leader", "dq_leader", "ddq_leader", "tau", "e", "r", "H_true", "H_nn",
+    "dqr", "ddqr", "xhat1", "chi_error", "A_error", "W_norm",
+)
+
+
+@dataclass
+class Evaluation:
+    """Derived signals and summary figures of one run."""
+
+    trajectory: dict[str, NDArray]
+    metrics: dict[str, Any]
+    models: list[learned.LearnedModel]
+    orbit: dict[str, NDArray]
+
+
+def versions() -> dict[str, str]:
+    out = {"python": platform.python_version()}
+    for dist in ("cdl-el", "pin", "numpy", "scipy", "numba", "matplotlib", "yourdfpy"):
+        try:
+            out[dist] = metadata.version(dist)
+        except metadata.PackageNotFoundError:
+            out[dist] = "not installed"
+    return out
+
+
+def relative_rms(estimate: NDArray, truth: NDArray, axis: int = 0) -> NDArray:
+    """sqrt(sum (estimate - truth)^2 / sum truth^2) along ``axis``."""
+    num = np.sqrt(np.sum((estimate - truth) ** 2, axis=axis))
+    den = np.sqrt(np.sum(truth**2, axis=axis))
+    return num / np.where(den > 0, den, np.nan)
+
+
+def settling_time(t: NDArray, err: NDArray, threshold: float) -> float | None:
+    """First time after which ``err`` stays below ``threshold`` (None if it never does)."""
+    above = np.nonzero(~(err < threshold))[0]
+    if above.size == 0:
+        return float(t[0])
+    if above[-1] == len(t) - 1:
+        return None
+    return float(t[above[-1] + 1])
+
+
+def evaluate(scn: Scenario, res: SimulationResult, mode: str) -> Evaluation:
+    """True H, tracking and learning figures for a finished (or partial) run."""
+    cfg = scn.config
+    leader, plant = scn.leader, scn.plant
+    chi = leader.state(res.t) if len(res.t) else np.zeros((0, 2 * scn.n))
+    q_ref, dq_ref, ddq_ref = leader.reference(chi)
+    H_true = plant.true_H(res.q, res.dq, res.dqr, res.ddqr)
+    traj = {
+        "t": res.t, "q": res.q, "dq": res.dq, "q_leader": q_ref, "dq_leader": dq_ref,
+        "ddq_leader": ddq_ref, "tau": res.tau, "e": res.e, "r": res.r, "H_true": H_true,
+        "H_nn": res.H_nn, "dqr": res.dqr, "ddqr": res.ddqr, "xhat1": res.xhat1,
+        "chi_error": res.chi_error, "A_error": res.A_error, "W_norm": res.W_norm,
+    }
+    track = np.linalg.norm(res.q - q_ref[:, None, :], axis=2) if len(res.t) else np.zeros((0,))
+    mcfg = cfg["metrics"]
+    transient = min(mcfg["transient"], cfg["simulation"]["duration"] / 3.0)
+    after = res.t >= transient - 1e-9
+    period = leader.slowest_period
+    tail_len = 2 * period if np.isfinite(period) else cfg["simulation"]["duration"] / 3.0
+    tail = res.t >= (res.t[-1] - tail_len - 1e-9) if len(res.t) else after
+    win = (res.t >= res.window[0] - 1e-9) & (res.t <= res.window[1] + 1e-9)
+
+    models: list[learned.LearnedModel] = []
+    # PD has nothing learned; a frozen (reused) run re-saves the weights it ran with.
+    W_used = {"adaptive": res.W_bar, "frozen": res.W_final, "pd": None}[mode]
+    if W_used is not None:
+        for i, robot in enumerate(scn.robots):
+            models.append(learned.from_lattice(
+                scn.network, W_used[i], robot=robot.name, urdf=str(robot.source),
+                agent=i + 1, window=res.window if mode == "adaptive" else (0.0, 0.0)))
+
+    # The learned model on the leader's orbit, against Pinocchio's RNEA there.
+    orbit: dict[str, NDArray] = {}
+    if models:
+        t_orbit = res.t[win] if win.any() else res.t
+        chi_o = leader.state(t_orbit)
+        qo, dqo, ddqo = leader.reference(chi_o)
+        H_rnea = np.stack([plant.inverse_dynamics(i, qo, dqo, ddqo) for i in range(scn.N)], 1)
+        H_hat = np.stack([m.evaluate(qo, dqo) for m in models], 1)
+        orbit = {"t": t_orbit, "H_rnea": H_rnea, "H_hat": H_hat}
+
+    agents = []
+    for i in range(scn.N):
+        entry: dict[str, Any] = {"agent": i + 1, "robot": scn.robots[i].name}
+        entry["estimator_settling_time"] = settling_time(
+            res.t, np.maximum(res.chi_error[:, i], res.A_error[:, i]),
+            mcfg["settling_threshold"]) if len(res.t) else None
+        entry["tracking_error_max_after_transient"] = (
+            float(track[after, i].max()) if after.any() else None)
+        entry["tracking_error_rms_last_two_periods"] = (
+            float(np.sqrt(np.mean(track[tail, i] ** 2))) if tail.any() else None)
+        if win.any():
+            entry["online_H_relative_rms"] = relative_rms(
+                res.H_nn[win, i], H_true[win, i]).tolist()
+        if orbit:
+            Hh, Ht = orbit["H_hat"][:, i], orbit["H_rnea"][:, i]
+            entry["learned_H_relative_rms"] = relative_rms(Hh, Ht).tolist()
+            entry["learned_H_abs_rms"] = np.sqrt(np.mean((Hh - Ht) ** 2, axis=0)).tolist()
+            entry["learned_H_vector_relative_rms"] = float(
+                np.sqrt(np.sum((Hh - Ht) ** 2) / np.sum(Ht**2)))
+            entry["torque_rms"] = np.sqrt(np.mean(Ht**2, axis=0)).tolist()
+        agents.append(entry)
+
+    def worst(key: str) -> float | None:
+        vals = [a[key] for a in agents if a.get(key) is not None]
+        return max(vals) if vals else None
+
+    settle = [a["estimator_settling_time"] for a in agents]
+    metrics = {
+        "format_version": METRICS_FORMAT_VERSION,
+        "status": res.status,
+        "message": res.message,
+        "scenario": cfg["scenario"]["name"],
+        "mode": mode,
+        "agents": agents,
+        "summary": {
+            "estimator_settling_time_max": (None if any(s is None for s in settle)
+                                            else max(settle)),
+            "tracking_error_max_after_transient": worst("tracking_error_max_after_transient"),
+            "tracking_error_rms_last_two_periods_max":
+                worst("tracking_error_rms_last_two_periods"),
+            "learned_H_relative_rms_max": (
+                max(max(a["learned_H_relative_rms"]) for a in agents) if orbit else None),
+            "transient": transient,
+            "tail_duration": tail_len,
+        },
+        "window": list(res.window),
+        "window_samples": res.window_samples,
+        "reference_velocity": cfg["controller"]["reference_velocity"],
+        "simulated_time": float(res.t[-1]) if len(res.t) else 0.0,
+        "steps": res.steps,
+        "wall_time_s": res.wall_time,
+        "us_per_step": 1e6 * res.wall_time / max(res.steps, 1),
+        "seed": cfg["simulation"]["seed"],
+        "versions": versions(),
+        "command": sys.argv,
+    }
+    return Evaluation(traj, metrics, models, orbit)
+
+
+def write_run(out: Path, scn: Scenario, ev: Evaluation, figures: bool = True) -> Path:
+    """Write the run directory atomically: build ``<out>.partial``, then rename to ``out``."""
+    out = Path(out)
+    if out.exists():
+        raise RunDirectoryError(f"output directory '{out}' already exists; choose another --out")
+    tmp = out.with_name(out.name + f".partial-{os.getpid()}")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    try:
+        (tmp / "learned").mkdir(parents=True)
+        (tmp / "config.toml").write_text(config_mod.to_toml(scn.config))
+        (tmp / "metrics.json").write_text(json.dumps(_jsonable(ev.metrics), indent=2) + "\n")
+        np.savez_compressed(tmp / "trajectory.npz", **ev.trajectory)
+        for model in ev.models:
+            model.save(tmp / "learned" / f"agent_{model.agent}.npz")
+        if figures and len(ev.trajectory["t"]) > 1:
+            from .plots import write_figures
+
+            write_figures(tmp / "figures", ev)
+        tmp.rename(out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return out
+
+
+def _jsonable(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {k: _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, (np.floating, float)):
+        return None if not np.isfinite(obj) else float(obj)
+    if isinstance(obj, np.integer):
+        return int(obj)
+    if isinstance(obj, np.ndarray):
+        return _jsonable(obj.tolist())
+    return obj
+
+
+def load_learned_models(run_dir: str | Path, num_agents: int) -> list[learned.LearnedModel]:
+    """``learned/agent_<i>.npz`` for i = 1..num_agents of a finished run."""
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise RunDirectoryError(f"run directory '{run_dir}' does not exist")
+    folder = run_dir / "learned"
+    files = sorted(folder.glob("agent_*.npz")) if folder.is_dir() else []
+    if len(files) != num_agents:
+        raise RunDirectoryError(f"'{run_dir}' holds {len(files)} learned models, this run has "
+                                f"{num_agents} agents; reuse a run with the same agents")
+    return [learned.load(folder / f"agent_{i}.npz") for i in range(1, num_agents + 1)]
