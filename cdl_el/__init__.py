@@ -8,12 +8,12 @@ The learner (estimator, rbf, controller, learned) never imports Pinocchio or the
 from .errors import (
     CdlError,
     ConfigError,
+    DivergenceError,
     GraphError,
     LeaderError,
     LearnedModelError,
     RobotError,
     RunDirectoryError,
-    SimulationDiverged,
 )
 
 __version__ = "0.1.0"
@@ -21,11 +21,11 @@ __version__ = "0.1.0"
 __all__ = [
     "CdlError",
     "ConfigError",
+    "DivergenceError",
     "GraphError",
     "LeaderError",
     "LearnedModelError",
     "RobotError",
     "RunDirectoryError",
-    "SimulationDiverged",
     "__version__",
 ]

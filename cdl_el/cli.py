@@ -73,8 +73,8 @@ def _apply_cli(raw: dict[str, Any], args: argparse.Namespace) -> None:
     if args.agents is not None and args.agents < 1:
         raise ConfigError("--agents", f"must be >= 1, got {args.agents}")
     robots = raw.setdefault("robots", {})
-    old_n = robots.get("agents") or (len(robots["urdf"]) if isinstance(robots.get("urdf"), list)
-                                      else 1)
+    urdf_list = robots.get("urdf")
+    old_n = robots.get("agents") or (len(urdf_list) if isinstance(urdf_list, list) else 1)
     if args.urdf is not None:
         robots["urdf"] = [str(args.urdf.resolve())]
         robots["agents"] = args.agents if args.agents is not None else old_n
@@ -95,9 +95,7 @@ def _apply_cli(raw: dict[str, Any], args: argparse.Namespace) -> None:
             if isinstance(rows, list) and rows and isinstance(rows[0], list):
                 initial[key] = [rows[i % len(rows)] for i in range(new_n)]
         edges = raw.get("graph", {}).get("edges")
-        if edges is not None and any(max(e[0], e[1]) > new_n for e in edges):
-            raw["graph"]["edges"] = [list(e) for e in default_edges(new_n)]
-        elif edges is not None and new_n > old_n:
+        if edges is not None and (new_n > old_n or any(max(e[:2]) > new_n for e in edges)):
             raw["graph"]["edges"] = [list(e) for e in default_edges(new_n)]
     if args.controller == "pd":
         raw.setdefault("controller", {})["mode"] = "pd"
@@ -219,7 +217,7 @@ def summary_table(metrics: dict[str, Any]) -> str:
         f"{metrics['scenario']}  mode={metrics['mode']}  status={metrics['status']}  "
         f"simulated {metrics['simulated_time']:.1f} s in {metrics['wall_time_s']:.1f} s "
         f"({metrics['us_per_step']:.1f} us/step)",
-        f"{'agent':>5}  {'est. settle [s]':>15}  {'max |e| t>=' + format(s['transient'], 'g') + 's':>16}"
+        f"{'agent':>5}  {'est. settle [s]':>15}  {'max |e| t>=' + format(s['transient'], 'g'):>14}s"
         f"  {'rms |e| last 2T':>15}  learned H rel. RMS per joint (on the leader orbit)",
     ]
     for a in metrics["agents"]:

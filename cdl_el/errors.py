@@ -47,7 +47,7 @@ class RunDirectoryError(CdlError):
     """A run directory is missing, incomplete or of an unknown format."""
 
 
-class SimulationDiverged(CdlError):
+class DivergenceError(CdlError):
     """The closed loop produced a non-finite or out-of-bound state.
 
     Attributes:

@@ -66,7 +66,7 @@ class Plant:
         """q'' (N, n) from (N, n) inputs, one ABA call per agent (reference path)."""
         return np.stack(
             [pin.aba(m, d, q[i], dq[i], tau[i]) for i, (m, d) in
-             enumerate(zip(self.models, self.datas))]
+             enumerate(zip(self.models, self.datas, strict=True))]
         )
 
     def mass_matrix(self, agent: int, q: NDArray) -> NDArray:

@@ -65,7 +65,8 @@ def write_figures(folder: Path, ev: Evaluation) -> list[Path]:
         ax.plot(t[shown], tr["q_leader"][shown, j], color="k", lw=1.6, ls="--", label="leader")
         ax.set_ylabel(f"joint {j + 1} [rad]")
         ax.grid(alpha=0.3)
-    axes[0, 0].set_title(r"Joint angles (solid), estimator $\hat{x}_{i1}$ (dotted), leader (dashed)")
+    axes[0, 0].set_title(
+        r"Joint angles (solid), estimator $\hat{x}_{i1}$ (dotted), leader (dashed)")
     axes[0, 0].legend(fontsize=7, ncol=min(N + 1, 6))
     axes[-1, 0].set_xlabel("time [s]")
     fig.tight_layout()

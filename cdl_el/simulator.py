@@ -234,8 +234,6 @@ class ClosedLoop:
         sq = slice(self.offsets[0], self.offsets[1])
         sdq = slice(self.offsets[1], self.offsets[2])
         W_view = self._view(x, 4)
-        chi_view = self._view(x, 2)
-        A_view = self._view(x, 3)
         W_sum = np.zeros((N, n, P))
         n_window = 0
         coeffs = (0.0, 0.5 * dt, 0.5 * dt, dt)

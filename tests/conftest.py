@@ -1,0 +1,49 @@
+"""Shared fixtures: the paper's runs are simulated once per test session."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cdl_el.cli import main
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def run_cli(args: list[str]) -> int:
+    return main([*args, "--quiet"])
+
+
+def load_run(run_dir: Path) -> dict:
+    with np.load(run_dir / "trajectory.npz") as f:
+        traj = {k: f[k] for k in f.files}
+    return {"dir": run_dir, "traj": traj,
+            "metrics": json.loads((run_dir / "metrics.json").read_text())}
+
+
+@pytest.fixture(scope="session")
+def paper_run(tmp_path_factory) -> dict:
+    """The paper's full 300 s scenario, adaptive, from the bundled config."""
+    out = tmp_path_factory.mktemp("paper") / "run"
+    assert run_cli(["--out", str(out)]) == 0
+    return load_run(out)
+
+
+@pytest.fixture(scope="session")
+def reuse_run(tmp_path_factory, paper_run) -> dict:
+    """100 s with the paper run's learned models, weights frozen."""
+    out = tmp_path_factory.mktemp("reuse") / "run"
+    assert run_cli(["--reuse", str(paper_run["dir"]), "--duration", "100", "--out",
+                    str(out)]) == 0
+    return load_run(out)
+
+
+@pytest.fixture(scope="session")
+def pd_run(tmp_path_factory) -> dict:
+    """100 s of the PD-only baseline (What = 0, no adaptation)."""
+    out = tmp_path_factory.mktemp("pd") / "run"
+    assert run_cli(["--controller", "pd", "--duration", "100", "--out", str(out)]) == 0
+    return load_run(out)

@@ -1,0 +1,123 @@
+"""The command line: run directory contents, options, and one-line errors on bad input."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from cdl_el.cli import main
+from cdl_el.planar_arm import PAPER_ARMS, planar_arm_urdf
+from cdl_el.results import TRAJECTORY_KEYS
+
+
+def test_short_run_writes_complete_run_directory(tmp_path):
+    """config.toml, metrics.json, trajectory.npz (all keys, right shapes), learned models
+    and figures; the resolved config records versions and seed in metrics."""
+    out = tmp_path / "run"
+    assert main(["run", "--duration", "3", "--out", str(out), "--quiet"]) == 0
+    assert (out / "config.toml").is_file()
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["status"] == "completed" and metrics["seed"] == 0
+    assert "pin" in metrics["versions"] and metrics["versions"]["numpy"]
+    with np.load(out / "trajectory.npz") as f:
+        assert set(TRAJECTORY_KEYS) <= set(f.files)
+        T = f["t"].shape[0]
+        assert T == 301
+        for key in ("q", "dq", "tau", "e", "r", "H_true", "H_nn"):
+            assert f[key].shape == (T, 5, 2), key
+        for key in ("q_leader", "dq_leader", "ddq_leader"):
+            assert f[key].shape == (T, 2), key
+    for i in range(1, 6):
+        with np.load(out / "learned" / f"agent_{i}.npz") as f:
+            assert f["centers"].shape == (256, 4) and f["weights"].shape == (256, 2)
+            assert str(f["input"]) == "q,dq"
+    figures = sorted(p.name for p in (out / "figures").glob("*.png"))
+    assert figures == ["estimator_errors.png", "fig3_tracking_error.png",
+                       "fig4_joint_tracking.png", "fig5_weight_convergence.png",
+                       "fig6_learned_dynamics.png"]
+    assert not list(tmp_path.glob("*.partial*"))
+
+
+def test_urdf_and_agents_without_verb(tmp_path):
+    """`cdl-el --urdf arm.urdf --agents 3` runs three copies of one arm."""
+    urdf = tmp_path / "arm.urdf"
+    urdf.write_text(planar_arm_urdf(PAPER_ARMS[1], "my_arm"))
+    out = tmp_path / "run"
+    assert main(["--urdf", str(urdf), "--agents", "3", "--duration", "2", "--out", str(out),
+                 "--quiet", "--no-figures"]) == 0
+    with np.load(out / "trajectory.npz") as f:
+        assert f["q"].shape[1:] == (3, 2)
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert [a["robot"] for a in metrics["agents"]] == ["my_arm"] * 3
+
+
+def test_set_override_reaches_the_run(tmp_path):
+    """--set controller.lambda=4 is in the resolved config of the run."""
+    out = tmp_path / "run"
+    assert main(["--duration", "1", "--set", "controller.lambda=4", "--out", str(out),
+                 "--quiet", "--no-figures"]) == 0
+    assert "lambda = 4" in (out / "config.toml").read_text()
+
+
+@pytest.mark.parametrize(
+    "args, phrase",
+    [
+        (["--set", "controller.lamda=3"], "did you mean 'lambda'"),
+        (["--set", "controller.K=[1, 2, 3]"], "controller.K"),
+        (["--urdf", "missing.urdf", "--agents", "2"], "does not exist"),
+        (["--set", "leader.A0=[[0.1, 1], [-1, 0]]"], "leader.A0"),
+        (["--set", "graph.edges=[[0, 1, 1.0], [1, 2, 1.0]]"], "cannot hear the leader"),
+        (["--set", "initial.q=[[0.1, 0.2]]"], "initial.q"),
+        (["--reuse", "no/such/run"], "does not exist"),
+        (["nonexistent.toml"], "does not exist"),
+    ],
+)
+def test_bad_input_is_one_line_exit_2_no_run_dir(tmp_path, args, phrase):
+    """Exit code 2, a one-line message with the key phrase, no traceback, no run directory."""
+    out = tmp_path / "run"
+    proc = subprocess.run([sys.executable, "-m", "cdl_el.cli", *args, "--out", str(out),
+                           "--duration", "1", "--quiet"], capture_output=True, text=True,
+                          cwd=tmp_path)
+    assert proc.returncode == 2, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and phrase in lines[0], proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert not out.exists() and not list(tmp_path.glob("run*"))
+
+
+def test_malformed_urdf(tmp_path):
+    """A URDF that is not XML is refused with the file named."""
+    bad = tmp_path / "bad.urdf"
+    bad.write_text("<robot name='x'><link name='a'></robot>")
+    proc = subprocess.run([sys.executable, "-m", "cdl_el.cli", "--urdf", str(bad), "--agents",
+                           "1", "--out", str(tmp_path / "run"), "--quiet"],
+                          capture_output=True, text=True)
+    assert proc.returncode == 2 and "not well-formed XML" in proc.stderr
+    assert "bad.urdf" in proc.stderr
+
+
+def test_debug_shows_traceback(tmp_path):
+    """--debug re-raises so the traceback is visible."""
+    proc = subprocess.run([sys.executable, "-m", "cdl_el.cli", "--set", "controller.lamda=1",
+                           "--debug", "--out", str(tmp_path / "r")], capture_output=True,
+                          text=True)
+    assert proc.returncode != 0 and "Traceback" in proc.stderr
+
+
+def test_console_script_is_installed():
+    """`cdl-el --version` works from the installed entry point."""
+    proc = subprocess.run(["cdl-el", "--version"], capture_output=True, text=True)
+    assert proc.returncode == 0 and proc.stdout.startswith("cdl-el ")
+
+
+def test_existing_out_is_refused(tmp_path):
+    """An existing --out directory is never overwritten."""
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "keep.txt").write_text("x")
+    assert main(["--duration", "1", "--out", str(out), "--quiet"]) == 2
+    assert (out / "keep.txt").read_text() == "x"

@@ -1,0 +1,85 @@
+"""Configs are validated key by key with messages that name the key."""
+
+from __future__ import annotations
+
+import filecmp
+from pathlib import Path
+
+import pytest
+
+from cdl_el import config
+from cdl_el.errors import ConfigError
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def paper_raw() -> dict:
+    return config.read_raw(config.bundled_config_path())
+
+
+def test_bundled_config_is_the_repository_config():
+    """configs/paper_2dof.toml and the package's bundled copy are the same file."""
+    assert filecmp.cmp(REPO / "configs" / "paper_2dof.toml", config.bundled_config_path(),
+                       shallow=False)
+
+
+def test_paper_config_holds_the_paper_parameters():
+    """Every parameter of the paper's scenario is in the config (SPEC sections 1-4)."""
+    cfg = config.load(config.bundled_config_path())
+    assert len(cfg["robots"]["urdf"]) == 5
+    assert all(Path(p).is_file() for p in cfg["robots"]["urdf"])
+    assert cfg["leader"]["chi0"] == [0.0, 0.8, 0.8, 0.0]
+    c = cfg["controller"]
+    assert (c["Gamma"], c["K"], c["sigma"], c["lambda"]) == (10.0, 10.0, 0.001, 2.0)
+    n = cfg["network"]
+    assert (n["nodes"], n["lower"], n["upper"], n["eta"]) == (4, -1.2, 1.2, 0.8)
+    assert cfg["simulation"]["duration"] == 300.0 and cfg["simulation"]["dt"] == 0.001
+    assert cfg["initial"]["q"][1] == [0.3, 0.5]
+
+
+@pytest.mark.parametrize(
+    "mutate, key, phrase",
+    [
+        (lambda r: r["controller"].update(lamda=2.0), "controller.lamda", "did you mean 'lambda'"),
+        (lambda r: r.update(simulaton={}), "simulaton", "did you mean 'simulation'"),
+        (lambda r: r["controller"].update(Gamma="ten"), "controller.Gamma", "must be a number"),
+        (lambda r: r["simulation"].update(dt=-1e-3), "simulation.dt", "must be > 0"),
+        (lambda r: r["network"].update(nodes=1.5), "network.nodes", "must be an integer"),
+        (lambda r: r["leader"].update(A0=[[0, 1], [1]]), "leader.A0", "same non-zero length"),
+        (lambda r: r["learning"].update(window=[250.0, 400.0]), "learning.window",
+         "ends after the run"),
+        (lambda r: r["robots"].pop("urdf"), "robots.urdf", "is required"),
+        (lambda r: r["controller"].update(mode="fast"), "controller.mode", "must be one of"),
+    ],
+)
+def test_bad_values_name_the_key(mutate, key, phrase):
+    """Unknown keys (with a suggestion), wrong types and out-of-range values."""
+    raw = paper_raw()
+    mutate(raw)
+    with pytest.raises(ConfigError, match=phrase) as info:
+        config.validate(raw, config.bundled_config_path().parent)
+    assert info.value.key == key
+
+
+def test_override_parsing():
+    """--set values are TOML values; keys are checked."""
+    assert config.parse_override("controller.lambda=4") == ("controller.lambda", 4)
+    assert config.parse_override("initial.dq=[0.1, 0]") == ("initial.dq", [0.1, 0])
+    raw = paper_raw()
+    config.apply_override(raw, "controller.lambda", 4.0)
+    assert config.validate(raw, config.bundled_config_path().parent)["controller"]["lambda"] == 4
+    with pytest.raises(ConfigError, match="did you mean 'sigma'"):
+        config.apply_override(raw, "controller.sigmaa", 1.0)
+
+
+def test_resolved_config_round_trips(tmp_path):
+    """The resolved config written to a run reloads to the same resolved config."""
+    from cdl_el.scenario import build
+
+    cfg = config.load(config.bundled_config_path())
+    build(cfg)
+    path = tmp_path / "config.toml"
+    path.write_text(config.to_toml(cfg))
+    again = config.load(path)
+    build(again)
+    assert again == cfg

@@ -1,0 +1,51 @@
+"""The layer-2 control law computes exactly SPEC section 4, agent by agent."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cdl_el.controller import control_law
+from cdl_el.rbf import LatticeRBF, gaussian_features
+
+
+def test_control_law_matches_equations():
+    """tau = W^T S(q, dq) - K r, r = dq - (v - lambda e), W' = -Gamma (S r^T + sigma W)."""
+    rng = np.random.default_rng(3)
+    N, n = 3, 2
+    net = LatticeRBF(2 * n)
+    P = net.num_neurons
+    q, dq = rng.normal(size=(N, n)), rng.normal(size=(N, n))
+    chihat, dchihat = rng.normal(size=(N, 2 * n)), rng.normal(size=(N, 2 * n))
+    W = rng.normal(size=(N, n, P))
+    K = np.array([10.0, 7.0])
+    lam, Gamma, sigma = 2.0, 10.0, 1e-3
+    for use_xhat2 in (False, True):
+        out = {k: np.zeros((N, n)) for k in ("tau", "e", "r", "y")}
+        S, dW = np.zeros((N, P)), np.zeros((N, n, P))
+        control_law(q, dq, chihat, dchihat, W, net.grid, net.inv_eta2, lam, K, Gamma, sigma,
+                    True, use_xhat2, S, out["tau"], dW, out["e"], out["r"], out["y"])
+        for i in range(N):
+            s = gaussian_features(np.r_[q[i], dq[i]], net.centers(), net.eta)
+            e = q[i] - chihat[i, :n]
+            v = chihat[i, n:] if use_xhat2 else dchihat[i, :n]
+            r = dq[i] - (v - lam * e)
+            np.testing.assert_allclose(S[i], s, rtol=1e-12)
+            np.testing.assert_allclose(out["e"][i], e)
+            np.testing.assert_allclose(out["r"][i], r)
+            np.testing.assert_allclose(out["tau"][i], W[i] @ s - K * r, rtol=1e-12)
+            np.testing.assert_allclose(dW[i], -Gamma * (np.outer(r, s) + sigma * W[i]),
+                                       rtol=1e-12)
+
+
+def test_frozen_weights_do_not_adapt():
+    """adapt=False gives W' = 0 and still uses W in the torque."""
+    net = LatticeRBF(2)
+    W = np.ones((1, 1, net.num_neurons))
+    S, dW = np.zeros((1, net.num_neurons)), np.full((1, 1, net.num_neurons), 5.0)
+    tau, e, r, y = (np.zeros((1, 1)) for _ in range(4))
+    control_law(np.zeros((1, 1)), np.zeros((1, 1)), np.zeros((1, 2)), np.zeros((1, 2)), W,
+                net.grid, net.inv_eta2, 2.0, np.array([10.0]), 10.0, 1e-3, False, False,
+                S, tau, dW, e, r, y)
+    assert np.all(dW == 0)
+    assert tau[0, 0] == pytest.approx(S.sum(), rel=1e-14)

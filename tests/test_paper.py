@@ -1,0 +1,78 @@
+"""The paper's scenario end to end: SPEC section 6 figures, on the default suite.
+
+The learned models are evaluated from the saved files with NumPy only, on the leader's
+orbit, against Pinocchio's RNEA: nothing of the project's own evaluation is trusted.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pinocchio as pin
+import tomllib
+
+
+def tail_rms(run: dict) -> np.ndarray:
+    """Per-agent RMS of |q_i - x01| over the last two leader periods (4 pi s)."""
+    tr = run["traj"]
+    t = tr["t"]
+    tail = t >= t[-1] - 4 * np.pi
+    err = np.linalg.norm(tr["q"] - tr["q_leader"][:, None, :], axis=2)
+    return np.sqrt(np.mean(err[tail] ** 2, axis=0))
+
+
+def test_estimator_errors_below_1e3_by_20s(paper_run):
+    """Every |chihat_i - chi0| and |Ahat_i - A0| is below 1e-3 for all t >= 20 s."""
+    tr = paper_run["traj"]
+    late = tr["t"] >= 20.0
+    assert tr["chi_error"][late].max() < 1e-3
+    assert tr["A_error"][late].max() < 1e-3
+
+
+def test_worst_tracking_error_after_50s(paper_run):
+    """max_i |q_i - x01| <= 0.025 rad for all t >= 50 s."""
+    tr = paper_run["traj"]
+    err = np.linalg.norm(tr["q"] - tr["q_leader"][:, None, :], axis=2)
+    assert err[tr["t"] >= 50.0].max() <= 0.025
+
+
+def test_learned_models_match_rnea_on_the_leader_orbit(paper_run):
+    """Each learned/agent_<i>.npz, evaluated by its documented formula on the leader orbit,
+    matches Pinocchio's rnea(q, q', q'') to <= 3 % relative RMS per joint."""
+    run_dir = paper_run["dir"]
+    cfg = tomllib.loads((run_dir / "config.toml").read_text())
+    t = np.linspace(0, 2 * np.pi, 629)
+    q = np.c_[0.8 * np.sin(t), 0.8 * np.cos(t)]
+    dq = np.c_[0.8 * np.cos(t), -0.8 * np.sin(t)]
+    ddq = -q
+    for i, urdf in enumerate(cfg["robots"]["urdf"], start=1):
+        with np.load(run_dir / "learned" / f"agent_{i}.npz") as f:
+            centers, eta, W = f["centers"], f["eta"], f["weights"]
+            assert str(f["input"]) == "q,dq"
+        Z = np.c_[q, dq]
+        S = np.exp(-((((Z[:, None, :] - centers[None]) / eta) ** 2).sum(-1)))
+        H_hat = S @ W
+        model = pin.buildModelFromUrdf(urdf)
+        data = model.createData()
+        H = np.array([pin.rnea(model, data, q[k], dq[k], ddq[k]) for k in range(len(t))])
+        rel = np.sqrt(((H_hat - H) ** 2).sum(0) / (H**2).sum(0))
+        assert np.all(rel <= 0.03), (i, rel)
+
+
+def test_metrics_report_the_same_learning_accuracy(paper_run):
+    """metrics.json's per-joint learned-H error agrees with the independent check (<= 3 %)."""
+    metrics = json.loads((paper_run["dir"] / "metrics.json").read_text())
+    assert metrics["status"] == "completed"
+    for agent in metrics["agents"]:
+        assert max(agent["learned_H_relative_rms"]) <= 0.03
+        assert agent["estimator_settling_time"] < 20.0
+
+
+def test_reuse_tracks_like_adaptive_and_beats_pd(paper_run, reuse_run, pd_run):
+    """Frozen learned weights track within 1.2x of the adaptive run's tail RMS error and at
+    least 20x better than the PD-only baseline."""
+    adaptive, reuse, pd = tail_rms(paper_run), tail_rms(reuse_run), tail_rms(pd_run)
+    assert np.all(reuse <= 1.2 * adaptive), (reuse, adaptive)
+    assert np.all(pd >= 20 * reuse), (pd, reuse)
+    assert reuse_run["metrics"]["mode"] == "frozen"
