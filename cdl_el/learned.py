@@ -25,6 +25,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from .errors import LearnedModelError
+from .npz import write_npz
 from .rbf import LatticeRBF, gaussian_features
 
 FORMAT_VERSION = 1
@@ -61,13 +62,13 @@ class LearnedModel:
         return gaussian_features(Z, self.centers, self.eta) @ self.weights
 
     def save(self, path: str | Path) -> None:
-        np.savez(
-            path, centers=self.centers, eta=self.eta, weights=self.weights,
+        write_npz(
+            path, dict(centers=self.centers, eta=self.eta, weights=self.weights,
             input=np.array(self.input), format_version=np.array(self.format_version),
             robot=np.array(self.robot), urdf=np.array(self.urdf), dof=np.array(self.dof),
             agent=np.array(self.agent), window=np.array(self.window, dtype=float),
             network=np.array(self.network),
-            **{k: np.asarray(v) for k, v in self.meta.items()},
+            **{k: np.asarray(v) for k, v in self.meta.items()}),
         )
 
 

@@ -23,6 +23,9 @@ from numpy.typing import ArrayLike, NDArray
 
 from .errors import ConfigError
 
+#: Largest full lattice accepted (neurons per agent).
+MAX_NEURONS = 2**22
+
 
 @njit(cache=True)
 def lattice_features(z: NDArray, grid: NDArray, inv_eta2: NDArray, out: NDArray) -> None:
@@ -73,6 +76,10 @@ class LatticeRBF:
             raise ConfigError("network.nodes", f"must be an integer >= 2, got {nodes}")
         self.dim = int(dim)
         self.nodes = int(nodes)
+        if self.nodes**self.dim > MAX_NEURONS:
+            raise ConfigError("network.nodes", f"a full lattice of {self.nodes}^{self.dim} = "
+                                               f"{self.nodes**self.dim:.3g} neurons exceeds "
+                                               f"{MAX_NEURONS}; use fewer nodes")
         self.lower = np.broadcast_to(np.asarray(lower, dtype=float), (self.dim,)).copy()
         self.upper = np.broadcast_to(np.asarray(upper, dtype=float), (self.dim,)).copy()
         self.eta = np.broadcast_to(np.asarray(eta, dtype=float), (self.dim,)).copy()

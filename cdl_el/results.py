@@ -29,6 +29,7 @@ from numpy.typing import NDArray
 from . import config as config_mod
 from . import learned
 from .errors import RunDirectoryError
+from .npz import write_npz
 from .scenario import Scenario
 from .simulator import SimulationResult
 
@@ -191,7 +192,7 @@ def write_run(out: Path, scn: Scenario, ev: Evaluation, figures: bool = True) ->
         (tmp / "learned").mkdir(parents=True)
         (tmp / "config.toml").write_text(config_mod.to_toml(scn.config))
         (tmp / "metrics.json").write_text(json.dumps(_jsonable(ev.metrics), indent=2) + "\n")
-        np.savez_compressed(tmp / "trajectory.npz", **ev.trajectory)
+        write_npz(tmp / "trajectory.npz", ev.trajectory, compress=True)
         for model in ev.models:
             model.save(tmp / "learned" / f"agent_{model.agent}.npz")
         if figures and len(ev.trajectory["t"]) > 1:

@@ -72,6 +72,24 @@ def _per_joint(key: str, value: Any, size: int) -> np.ndarray:
     return arr
 
 
+#: Largest memory a run may plan to hold (state, buffers, records) [bytes].
+MEMORY_BUDGET = 8 * 2**30
+
+
+def _check_memory(N: int, n: int, P: int, duration: float, dt: float, record_every: int) -> None:
+    """Refuse, before any work, a run whose arrays would not fit in memory."""
+    state = N * (2 * n + 2 * n + 4 * n * n + P * n) * 8 * 7  # x, stage buffers, W sum
+    records = (duration / dt / record_every + 1) * N * (10 * n + 2) * 8 * 2  # + evaluation
+    if state > MEMORY_BUDGET:
+        raise ConfigError("network.nodes", f"the network has {P} neurons per agent, "
+                                           f"{state / 2**30:.1f} GiB of state for {N} agents; "
+                                           "use fewer network.nodes")
+    if records > MEMORY_BUDGET:
+        raise ConfigError("simulation.record_rate", f"recording {duration:g} s at this rate "
+                                                    f"needs {records / 2**30:.1f} GiB; lower "
+                                                    "simulation.record_rate or the duration")
+
+
 def build(cfg: dict[str, Any]) -> Scenario:
     """Load the robots and build leader, graph, network and gains; fills defaults into cfg."""
     N = cfg["robots"]["agents"]
@@ -119,6 +137,7 @@ def build(cfg: dict[str, Any]) -> Scenario:
     window = (2.0 * duration / 3.0, duration) if win is None else (win[0], win[1])
     cfg["learning"]["window"] = list(window)
     record_every = int(round(1.0 / (sim["record_rate"] * sim["dt"])))
+    _check_memory(N, n, network.num_neurons, duration, sim["dt"], record_every)
     return Scenario(cfg, robots, plant, leader, graph, network, gains, q0, dq0, window,
                     record_every)
 

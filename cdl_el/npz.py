@@ -1,0 +1,29 @@
+"""Byte-reproducible ``.npz`` files.
+
+``numpy.savez`` stamps every member with the current time, so two identical runs give
+different files. Here every member gets the same fixed timestamp: the same arrays give
+the same bytes, which makes "same config and seed, bit-identical outputs" checkable with
+a file hash.
+"""
+
+from __future__ import annotations
+
+import zipfile
+from collections.abc import Mapping
+from pathlib import Path
+
+import numpy as np
+
+_EPOCH = (1980, 1, 1, 0, 0, 0)
+
+
+def write_npz(path: str | Path, arrays: Mapping[str, object], compress: bool = False) -> None:
+    """Write ``arrays`` as a ``.npz`` readable by :func:`numpy.load` (no pickles)."""
+    method = zipfile.ZIP_DEFLATED if compress else zipfile.ZIP_STORED
+    with zipfile.ZipFile(path, "w", compression=method) as zf:
+        for name, value in arrays.items():
+            info = zipfile.ZipInfo(f"{name}.npy", date_time=_EPOCH)
+            info.compress_type = method
+            info.external_attr = 0o644 << 16
+            with zf.open(info, "w", force_zip64=True) as f:
+                np.lib.format.write_array(f, np.asanyarray(value), allow_pickle=False)
