@@ -325,7 +325,8 @@ class ClosedLoop:
         rec["dqr"][k] = v - lam * e
         rec["ddqr"][k] = dv - lam * (dq - v)
         rec["xhat1"][k] = chihat[:, :n]
-        rec["W_norm"][k] = np.sqrt((self._view(x, 4) ** 2).sum(axis=2))
+        with np.errstate(over="ignore"):  # huge but finite weights just before divergence
+            rec["W_norm"][k] = np.sqrt((self._view(x, 4) ** 2).sum(axis=2))
         chi_err[k] = np.linalg.norm(chihat - chi0, axis=1)
         A_err[k] = np.linalg.norm(Ahat - self.leader.A0, axis=(1, 2))
         return True

@@ -1,0 +1,121 @@
+"""Faults: a diverging run, Ctrl-C mid-run, and bit-identical reruns."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from cdl_el.cli import main
+
+
+def digest(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def test_divergence_keeps_partial_results(tmp_path, capsys):
+    """A bound the motion must exceed stops the run: exit 3, the time and agent named,
+    metrics status 'diverged', the trajectory up to that point written."""
+    out = tmp_path / "run"
+    code = main(["--duration", "20", "--set", "simulation.divergence_bound=0.9",
+                 "--out", str(out), "--quiet"])
+    err = capsys.readouterr().err
+    assert code == 3
+    assert "diverged at t = " in err and "agent " in err and str(out) in err
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["status"] == "diverged"
+    with np.load(out / "trajectory.npz") as f:
+        assert 1 < f["t"].size < 2001
+        assert np.all(np.isfinite(f["q"]))
+
+
+def test_divergence_from_a_destabilising_gain(tmp_path, capsys):
+    """A huge adaptation gain with a tiny feedback gain blows the loop up: exit 3."""
+    out = tmp_path / "run"
+    code = main(["--duration", "30", "--set", "controller.Gamma=1e7", "--set",
+                 "controller.K=1e-3", "--out", str(out), "--quiet", "--no-figures"])
+    assert code == 3, capsys.readouterr().err
+    assert json.loads((out / "metrics.json").read_text())["status"] == "diverged"
+
+
+def _start(args: list[str], cwd: Path) -> tuple[subprocess.Popen, list[bytes]]:
+    proc = subprocess.Popen([sys.executable, "-m", "cdl_el.cli", *args], cwd=cwd,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    chunks: list[bytes] = []
+
+    def drain():
+        while True:
+            b = proc.stderr.read1(4096)
+            if not b:
+                break
+            chunks.append(b)
+
+    threading.Thread(target=drain, daemon=True).start()
+    return proc, chunks
+
+
+def _wait_for_progress(chunks: list[bytes], timeout: float = 120.0) -> None:
+    """Wait until the progress bar shows simulated time > 1 s."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        text = b"".join(chunks).decode(errors="replace")
+        if "/300 s" in text and any(f"| {k}." in text for k in range(1, 300)):
+            return
+        time.sleep(0.1)
+    raise AssertionError("the run never showed progress: " + text[-500:])
+
+
+def test_sigint_writes_consistent_partial_run(tmp_path):
+    """SIGINT mid-run: the current step finishes, the partial run is written with status
+    'interrupted', exit code 130."""
+    out = tmp_path / "run"
+    proc, chunks = _start(["--out", str(out), "--no-figures"], tmp_path)
+    _wait_for_progress(chunks)
+    proc.send_signal(signal.SIGINT)
+    proc.wait(timeout=120)
+    assert proc.returncode == 130, b"".join(chunks).decode()
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["status"] == "interrupted"
+    with np.load(out / "trajectory.npz") as f:
+        T = f["t"].size
+        assert 100 < T < 30001
+        assert f["q"].shape[0] == T and f["H_true"].shape[0] == T
+    assert len(list((out / "learned").glob("*.npz"))) in (0, 5)
+
+
+def test_second_sigint_exits_at_once(tmp_path):
+    """A second Ctrl-C exits immediately with 130 and leaves no run directory."""
+    out = tmp_path / "run"
+    proc, chunks = _start(["--out", str(out)], tmp_path)
+    _wait_for_progress(chunks)
+    proc.send_signal(signal.SIGINT)
+    time.sleep(0.05)
+    proc.send_signal(signal.SIGINT)
+    proc.wait(timeout=30)
+    assert proc.returncode == 130
+    assert not out.exists()
+    assert not [p for p in os.listdir(tmp_path) if p.startswith("run")]
+
+
+def test_reruns_are_bit_identical(tmp_path):
+    """Same config and seed: byte-identical trajectory.npz and learned models."""
+    runs = []
+    for k in range(2):
+        out = tmp_path / f"run{k}"
+        assert main(["--duration", "6", "--set", "learning.window=[3.0, 6.0]", "--out",
+                     str(out), "--quiet", "--no-figures"]) == 0
+        runs.append(out)
+    assert digest(runs[0] / "trajectory.npz") == digest(runs[1] / "trajectory.npz")
+    for i in range(1, 6):
+        name = f"learned/agent_{i}.npz"
+        assert digest(runs[0] / name) == digest(runs[1] / name)
+    metrics = json.loads((runs[0] / "metrics.json").read_text())
+    assert metrics["command"] and metrics["versions"]["cdl-el"]
