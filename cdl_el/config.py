@@ -177,6 +177,51 @@ def window() -> Checker:
     return check
 
 
+def or_literal(check: Checker, *literals: str) -> Checker:
+    """``check``, or one of the given strings (e.g. "orbit", "ready")."""
+
+    def wrapped(key: str, v: Any) -> Any:
+        if isinstance(v, str):
+            if v in literals:
+                return v
+            raise ConfigError(key, f"must be {' or '.join(repr(x) for x in literals)} or a "
+                                   f"value, got {v!r}")
+        return check(key, v)
+
+    return wrapped
+
+
+def string_or_list() -> Checker:
+    def check(key: str, v: Any) -> list[str]:
+        if isinstance(v, str):
+            return [v]
+        if not isinstance(v, list) or not v or not all(isinstance(x, str) for x in v):
+            raise ConfigError(key, "must be a name or a non-empty list of names")
+        return list(v)
+
+    return check
+
+
+def int_list(lo: int = 1) -> Checker:
+    one = integer(lo)
+
+    def check(key: str, v: Any) -> list[int]:
+        if not isinstance(v, list) or not v:
+            raise ConfigError(key, f"must be a non-empty list of integers, got {v!r}")
+        return [one(f"{key}[{i}]", x) for i, x in enumerate(v)]
+
+    return check
+
+
+def joint_table() -> Checker:
+    def check(key: str, v: Any) -> dict[str, float]:
+        if not isinstance(v, Mapping):
+            raise ConfigError(key, "must be a table of joint name = value")
+        return {str(k): _number(x, f"{key}.{k}") for k, x in v.items()}
+
+    return check
+
+
 # --- the schema ---------------------------------------------------------------------------
 #: section -> key -> (checker, default). A default of ``REQUIRED`` must be given.
 REQUIRED = object()
@@ -187,12 +232,22 @@ SCHEMA: dict[str, dict[str, tuple[Checker, Any]]] = {
         "description": (string(), ""),
     },
     "robots": {
-        "urdf": (path_list(), REQUIRED),
+        "urdf": (path_list(), None),
+        "name": (string_or_list(), None),
         "agents": (integer(1), None),
+        "heterogeneity": (real(0.0, 0.95), 0.0),
+        "payload": (real(0.0), 0.0),
+        "lock": (joint_table(), None),
+        "lock_pattern": (string(), r"(finger|gripper|hand_joint)"),
     },
     "leader": {
-        "A0": (matrix(), REQUIRED),
-        "chi0": (vector(), REQUIRED),
+        "A0": (matrix(), None),
+        "chi0": (vector(), None),
+        "nominal": (or_literal(vector(), "ready"), "ready"),
+        "amplitude": (real_or_list(0.0, strict_lo=True), 0.4),
+        "frequency": (real(0.0, strict_lo=True), 1.0),
+        "harmonics": (int_list(1), None),
+        "phase": (vector(), None),
     },
     "graph": {
         "edges": (edges(), None),
@@ -210,10 +265,17 @@ SCHEMA: dict[str, dict[str, tuple[Checker, Any]]] = {
         "reference_velocity": (string(("estimator_derivative", "xhat2")), "estimator_derivative"),
     },
     "network": {
+        "type": (string(("auto", "lattice", "trajectory")), "auto"),
         "nodes": (integer(2), 4),
-        "lower": (real_or_list(), -1.2),
-        "upper": (real_or_list(), 1.2),
+        "lower": (or_literal(real_or_list(), "orbit"), "orbit"),
+        "upper": (or_literal(real_or_list(), "orbit"), "orbit"),
+        "margin": (real(0.0), 0.2),
         "eta": (real_or_list(0.0, strict_lo=True), 0.8),
+        "width": (real(0.0, strict_lo=True), 0.5),
+        "spacing": (real(0.0, strict_lo=True), 0.25),
+        "max_neurons": (integer(1), 1000),
+        "cutoff": (real(0.0, strict_lo=True), 4.0),
+        "scale": (or_literal(real_or_list(0.0, strict_lo=True), "orbit"), "orbit"),
     },
     "initial": {
         "q": (vector_or_matrix(), None),
@@ -279,20 +341,30 @@ def validate(raw: Mapping[str, Any], base_dir: Path | None = None) -> dict[str, 
     if out["learning"]["window"] == "last_third":
         out["learning"]["window"] = None
     base = Path(base_dir) if base_dir is not None else Path.cwd()
-    out["robots"]["urdf"] = [str((base / p).resolve()) if not Path(p).is_absolute() else p
-                             for p in out["robots"]["urdf"]]
+    if out["robots"]["urdf"] is not None:
+        out["robots"]["urdf"] = [str((base / p).resolve()) if not Path(p).is_absolute() else p
+                                 for p in out["robots"]["urdf"]]
     _check_consistency(out)
     return out
 
 
 def _check_consistency(cfg: dict[str, Any]) -> None:
     """Cross-key checks that need no robot model."""
-    urdfs, agents = cfg["robots"]["urdf"], cfg["robots"]["agents"]
+    urdfs, names = cfg["robots"]["urdf"], cfg["robots"]["name"]
+    if (urdfs is None) == (names is None):
+        raise ConfigError("robots.urdf", "give exactly one of robots.urdf (URDF files) and "
+                                         "robots.name (example-robot-data arms)")
+    sources = urdfs if urdfs is not None else names
+    which = "robots.urdf" if urdfs is not None else "robots.name"
+    agents = cfg["robots"]["agents"]
     if agents is None:
-        cfg["robots"]["agents"] = len(urdfs)
-    elif len(urdfs) not in (1, agents):
-        raise ConfigError("robots.agents", f"is {agents} but robots.urdf lists {len(urdfs)} "
-                                           "files; give one URDF, or one per agent")
+        cfg["robots"]["agents"] = len(sources)
+    elif len(sources) not in (1, agents):
+        raise ConfigError("robots.agents", f"is {agents} but {which} lists {len(sources)} "
+                                           "entries; give one, or one per agent")
+    if (cfg["leader"]["A0"] is None) != (cfg["leader"]["chi0"] is None):
+        raise ConfigError("leader.A0", "give both leader.A0 and leader.chi0, or neither (a "
+                                       "periodic leader from leader.nominal/amplitude/frequency)")
     sim = cfg["simulation"]
     stride = 1.0 / (sim["record_rate"] * sim["dt"])
     if stride < 1 - 1e-9 or abs(stride - round(stride)) > 1e-6 * stride:

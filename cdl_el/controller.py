@@ -19,7 +19,7 @@ import numpy as np
 from numba import njit
 from numpy.typing import NDArray
 
-from .rbf import lattice_features
+from .rbf import lattice_features, trajectory_features
 
 
 @njit(cache=True)
@@ -29,15 +29,14 @@ def control_law(
     chihat: NDArray,
     dchihat: NDArray,
     W: NDArray,
-    grid: NDArray,
-    inv_eta2: NDArray,
+    S: NDArray,
+    active: NDArray,
     lam: float,
     K: NDArray,
     Gamma: float,
     sigma: float,
     adapt: bool,
     use_xhat2: bool,
-    S: NDArray,
     tau: NDArray,
     dW: NDArray,
     e: NDArray,
@@ -50,22 +49,17 @@ def control_law(
         q, dq: (N, n) joint positions and velocities.
         chihat, dchihat: (N, 2n) estimator state and its derivative (layer 1).
         W: (N, n, P) network weights, one row of P per joint (What_i^T, row j = What_ij).
-        grid, inv_eta2: the lattice (see :func:`cdl_el.rbf.lattice_features`).
+        S: (N, P) features S(Z_i), Z_i = (q_i, dq_i) (see :mod:`cdl_el.rbf`).
+        active: (N,) neurons in use per agent; slots beyond hold S = 0 and W = 0.
         lam, K, Gamma, sigma: gains; K is the (n,) diagonal of the feedback matrix.
         adapt: integrate the weights (False: dW = 0).
         use_xhat2: take xhat_i2 instead of d/dt xhat_i1 as the reference velocity.
-        S: (N, P) feature buffer (output).
         tau, e, r, y: (N, n) outputs: torque, position error, filtered error, W^T S.
         dW: (N, n, P) output: weight derivatives.
     """
     N, n = q.shape
-    P = W.shape[2]
-    z = np.empty(2 * n)
     for i in range(N):
-        for j in range(n):
-            z[j] = q[i, j]
-            z[n + j] = dq[i, j]
-        lattice_features(z, grid, inv_eta2, S[i])
+        P = active[i]
         for j in range(n):
             v = chihat[i, n + j] if use_xhat2 else dchihat[i, j]
             e[i, j] = q[i, j] - chihat[i, j]
@@ -84,3 +78,18 @@ def control_law(
             else:
                 for p in range(P):
                     dW[i, j, p] = 0.0
+
+
+@njit(cache=True)
+def network_features(q, dq, kind, grid, inv_eta2, centers, active, cutoff2, S):
+    """S(Z_i) for every agent: the full lattice (kind 0) or trajectory centres (kind 1)."""
+    N, n = q.shape
+    z = np.empty(2 * n)
+    for i in range(N):
+        for j in range(n):
+            z[j] = q[i, j]
+            z[n + j] = dq[i, j]
+        if kind == 0:
+            lattice_features(z, grid, inv_eta2, S[i])
+        else:
+            trajectory_features(z, centers[i], active[i], inv_eta2, cutoff2, S[i])

@@ -112,3 +112,71 @@ class Leader:
         d1 = chi @ self.A0.T
         d2 = d1 @ self.A0.T
         return chi[..., :n], d1[..., :n], d2[..., :n]
+
+
+def periodic_leader(
+    nominal: ArrayLike,
+    amplitude: ArrayLike,
+    frequency: float,
+    harmonics: ArrayLike | None = None,
+    phase: ArrayLike | None = None,
+) -> tuple[NDArray, NDArray]:
+    """A0 (2n x 2n) and chi0 whose first n states are the absolute joint reference
+
+        q_j(t) = nominal_j + amplitude_j sin(h_j omega t + phase_j).
+
+    The motion is a sum of modes z = [1, sin(w t), cos(w t), sin(2 w t), ...] (eigenvalues
+    0 and +-i k w: Assumption 1 holds, the leader is periodic with period 2 pi / w). The
+    state is chi = T z with T = [C; D]: C (n x 2n) reads the joint reference off the modes,
+    D completes T to an invertible matrix (an orthonormal basis of C's null space), so
+    ``x01 = q_ref`` exactly and A0 = T Lambda T^{-1}. Note that x02 is then not q_ref';
+    the controller takes d/dt xhat_i1 from layer 1 (the default reference velocity).
+
+    Args:
+        nominal: (n,) centre of the motion [rad].
+        amplitude: (n,) or scalar amplitudes [rad].
+        frequency: base angular frequency omega [rad/s].
+        harmonics: (n,) positive integers h_j (default 1, 1, 2, 2, 3, ...).
+        phase: (n,) phases [rad] (default 0, pi/2, 0, pi/2, ...).
+    """
+    c = np.asarray(nominal, dtype=float)
+    n = c.size
+    a = np.broadcast_to(np.asarray(amplitude, dtype=float), (n,))
+    h = (np.array([(j + 2) // 2 for j in range(n)]) if harmonics is None
+         else np.asarray(harmonics))
+    ph = (np.array([0.0 if j % 2 == 0 else np.pi / 2 for j in range(n)]) if phase is None
+          else np.broadcast_to(np.asarray(phase, dtype=float), (n,)))
+    if h.shape != (n,) or np.any(h < 1) or np.any(h != np.round(h)):
+        raise LeaderError(f"leader.harmonics must be {n} positive integers, got {h.tolist()}")
+    if not frequency > 0:
+        raise LeaderError(f"leader.frequency must be > 0, got {frequency}")
+    h = h.astype(int)
+    K = int(h.max())
+    use_constant = bool(np.any(c != 0))
+    modes = (1 if use_constant else 0) + 2 * K
+    if modes > 2 * n:
+        raise LeaderError(f"leader: harmonics up to {K} with a non-zero nominal need "
+                          f"{modes} states but 2n = {2 * n}; use lower leader.harmonics")
+    off = 1 if use_constant else 0
+    C = np.zeros((n, 2 * n))
+    Lam = np.zeros((2 * n, 2 * n))
+    z0 = np.zeros(2 * n)
+    if use_constant:
+        C[:, 0] = c
+        z0[0] = 1.0
+    for k in range(1, K + 1):
+        s, co = off + 2 * (k - 1), off + 2 * (k - 1) + 1
+        Lam[s, co], Lam[co, s] = k * frequency, -k * frequency
+        z0[co] = 1.0
+    for j in range(n):
+        s = off + 2 * (h[j] - 1)
+        C[j, s] = a[j] * np.cos(ph[j])
+        C[j, s + 1] = a[j] * np.sin(ph[j])
+    if np.linalg.matrix_rank(C) < n:
+        raise LeaderError("leader: the joints' reference motions are linearly dependent "
+                          "(each needs its own harmonic/phase); change leader.harmonics or "
+                          "leader.phase, or give a non-zero amplitude to every joint")
+    _, _, Vt = np.linalg.svd(C)
+    T = np.vstack([C, Vt[n:]])
+    A0 = T @ Lam @ np.linalg.inv(T)
+    return A0, T @ z0

@@ -26,7 +26,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from .errors import LearnedModelError
 from .npz import write_npz
-from .rbf import LatticeRBF, gaussian_features
+from .rbf import LatticeRBF, TrajectoryRBF, gaussian_features
 
 FORMAT_VERSION = 1
 INPUT_LAYOUT = "q,dq"
@@ -72,11 +72,20 @@ class LearnedModel:
         )
 
 
-def from_lattice(network: LatticeRBF, weights: NDArray, **meta) -> LearnedModel:
-    """A learned model of a lattice network with weights (P, n)."""
-    extra = {"nodes": network.nodes, "lower": network.lower, "upper": network.upper}
-    return LearnedModel(centers=network.centers(), eta=network.eta.copy(),
-                        weights=np.asarray(weights, dtype=float), meta=extra, **meta)
+def from_network(network: LatticeRBF | TrajectoryRBF, weights: NDArray,
+                 centers: NDArray | None = None, **meta) -> LearnedModel:
+    """A learned model: the lattice's centres, or an agent's own ``centers`` (P, d) for a
+    trajectory network; ``weights`` (P, n) (extra slots beyond P are dropped)."""
+    if network.kind == "lattice":
+        extra = {"nodes": network.nodes, "lower": network.lower, "upper": network.upper}
+        centers = network.centers()
+    else:
+        extra = {"scale": network.scale, "width": network.width, "spacing": network.spacing,
+                 "cutoff": network.cutoff, "max_neurons": network.max_neurons}
+        centers = np.asarray(centers, dtype=float)
+    weights = np.asarray(weights, dtype=float)[: len(centers)]
+    return LearnedModel(centers=centers, eta=network.eta.copy(), weights=weights,
+                        network=network.kind, meta=extra, **meta)
 
 
 def load(path: str | Path) -> LearnedModel:
@@ -119,12 +128,30 @@ def load(path: str | Path) -> LearnedModel:
     )
 
 
-def check_compatible(model: LearnedModel, network: LatticeRBF, dof: int, robot: str,
-                     source: str) -> None:
+def check_compatible(model: LearnedModel, network: LatticeRBF | TrajectoryRBF, dof: int,
+                     robot: str, source: str) -> None:
     """Refuse to reuse ``model`` in a run whose network, DOF or robot differs (names the field)."""
     if model.dof != dof:
         raise LearnedModelError(f"{source}: field 'dof' is {model.dof} but the run's robots "
                                 f"have {dof} joints")
+    if model.network != network.kind:
+        raise LearnedModelError(f"{source}: field 'network' is '{model.network}' but the run "
+                                f"uses a '{network.kind}' network; set network.type to match")
+    if network.kind == "trajectory":
+        if model.centers.shape[1] != network.dim:
+            raise LearnedModelError(f"{source}: field 'centers' is {model.centers.shape[1]}-D, "
+                                    f"the run's network input is {network.dim}-D")
+        if model.num_neurons > network.max_neurons:
+            raise LearnedModelError(f"{source}: field 'centers' holds {model.num_neurons} "
+                                    f"neurons, more than network.max_neurons = "
+                                    f"{network.max_neurons}")
+        if not np.allclose(np.broadcast_to(model.eta, (network.dim,)), network.eta):
+            raise LearnedModelError(f"{source}: field 'eta' differs from the run's widths "
+                                    "(network.width x network.scale)")
+        if model.robot and robot and model.robot != robot:
+            raise LearnedModelError(f"{source}: field 'robot' is '{model.robot}' but this "
+                                    f"agent is '{robot}'; reuse a run of the same robots")
+        return
     if model.num_neurons != network.num_neurons or model.centers.shape[1] != network.dim:
         raise LearnedModelError(
             f"{source}: field 'centers' has shape {model.centers.shape}, the run's network "

@@ -57,29 +57,43 @@ class Plant:
             merged = pin.appendModel(merged, _prefixed(m, f"agent{i}/"), 0, pin.SE3.Identity())
         self.merged = merged
         self.merged_data = merged.createData()
+        # Continuous joints: the controller's coordinate is the angle; Pinocchio wants
+        # (cos, sin). integrate(neutral, theta) maps one to the other for every joint type.
+        self.continuous = merged.nq != merged.nv
+        self._merged_neutral = pin.neutral(merged)
+        self._neutrals = [pin.neutral(m) for m in self.models]
+
+    def _config(self, agent: int, theta: NDArray) -> NDArray:
+        if self.models[agent].nq == self.models[agent].nv:
+            return theta
+        return pin.integrate(self.models[agent], self._neutrals[agent], theta)
 
     def acceleration(self, q: NDArray, dq: NDArray, tau: NDArray) -> NDArray:
         """q'' of all agents, flat (N n,), from flat q, q', tau via one merged ABA call."""
+        if self.continuous:
+            q = pin.integrate(self.merged, self._merged_neutral, q)
         return pin.aba(self.merged, self.merged_data, q, dq, tau)
 
     def acceleration_per_agent(self, q: NDArray, dq: NDArray, tau: NDArray) -> NDArray:
         """q'' (N, n) from (N, n) inputs, one ABA call per agent (reference path)."""
         return np.stack(
-            [pin.aba(m, d, q[i], dq[i], tau[i]) for i, (m, d) in
+            [pin.aba(m, d, self._config(i, q[i]), dq[i], tau[i]) for i, (m, d) in
              enumerate(zip(self.models, self.datas, strict=True))]
         )
 
     def mass_matrix(self, agent: int, q: NDArray) -> NDArray:
         """M_i(q) (n, n), symmetrised (CRBA fills only the upper triangle); agent is 0-based."""
-        M = pin.crba(self.models[agent], self.datas[agent], q)
+        M = pin.crba(self.models[agent], self.datas[agent], self._config(agent, q))
         return np.triu(M) + np.triu(M, 1).T
 
     def coriolis_matrix(self, agent: int, q: NDArray, dq: NDArray) -> NDArray:
         """C_i(q, q') with M' - 2C skew-symmetric."""
-        return pin.computeCoriolisMatrix(self.models[agent], self.datas[agent], q, dq).copy()
+        return pin.computeCoriolisMatrix(self.models[agent], self.datas[agent],
+                                         self._config(agent, q), dq).copy()
 
     def gravity(self, agent: int, q: NDArray) -> NDArray:
-        return pin.computeGeneralizedGravity(self.models[agent], self.datas[agent], q).copy()
+        return pin.computeGeneralizedGravity(self.models[agent], self.datas[agent],
+                                             self._config(agent, q)).copy()
 
     def true_H(self, q: NDArray, dq: NDArray, dqr: NDArray, ddqr: NDArray) -> NDArray:
         """H = M(q) qr'' + C(q, q') qr' + g(q) for samples (..., N, n); same shape out."""
@@ -87,18 +101,25 @@ class Plant:
         shape = q.shape
         flat = [a.reshape(-1, self.N, self.n) for a in (q, dq, dqr, ddqr)]
         out = np.empty_like(flat[0])
+        # The merged model: M is block-diagonal and C, g stack, so three calls per sample
+        # serve every agent.
+        m, d = self.merged, self.merged_data
         for t in range(out.shape[0]):
-            for i in range(self.N):
-                qi, dqi = flat[0][t, i], flat[1][t, i]
-                out[t, i] = (
-                    self.mass_matrix(i, qi) @ flat[3][t, i]
-                    + self.coriolis_matrix(i, qi, dqi) @ flat[2][t, i]
-                    + self.gravity(i, qi)
-                )
+            qt = flat[0][t].ravel()
+            if self.continuous:
+                qt = pin.integrate(m, self._merged_neutral, qt)
+            dqt = flat[1][t].ravel()
+            M = pin.crba(m, d, qt)
+            M = np.triu(M) + np.triu(M, 1).T
+            C = pin.computeCoriolisMatrix(m, d, qt, dqt)
+            g = pin.computeGeneralizedGravity(m, d, qt)
+            out[t] = (M @ flat[3][t].ravel() + C @ flat[2][t].ravel() + g).reshape(
+                self.N, self.n)
         return out.reshape(shape)
 
     def inverse_dynamics(self, agent: int, q: NDArray, dq: NDArray, ddq: NDArray) -> NDArray:
         """RNEA tau = M q'' + C q' + g for samples (T, n) of one agent (0-based)."""
         q, dq, ddq = (np.atleast_2d(np.asarray(a, dtype=float)) for a in (q, dq, ddq))
         m, d = self.models[agent], self.datas[agent]
-        return np.stack([pin.rnea(m, d, q[t], dq[t], ddq[t]).copy() for t in range(len(q))])
+        return np.stack([pin.rnea(m, d, self._config(agent, q[t]), dq[t], ddq[t]).copy()
+                         for t in range(len(q))])

@@ -53,7 +53,7 @@ def lattice_features(z: NDArray, grid: NDArray, inv_eta2: NDArray, out: NDArray)
 
 
 class LatticeRBF:
-    """A Gaussian RBF network whose centres are a full regular lattice.
+    """A Gaussian RBF network whose centres are a full regular lattice (the paper's).
 
     Args:
         dim: Input dimension (2n for Z = (q, q')).
@@ -61,6 +61,8 @@ class LatticeRBF:
         lower, upper: Lattice bounds, scalars or (dim,) arrays [rad, rad/s].
         eta: Gaussian width, scalar or (dim,) [same units as Z].
     """
+
+    kind = "lattice"
 
     def __init__(
         self,
@@ -94,6 +96,12 @@ class LatticeRBF:
     def num_neurons(self) -> int:
         """P = nodes ** dim."""
         return self.nodes**self.dim
+
+    def initial_state(self, num_agents: int) -> tuple[NDArray, NDArray]:
+        """Per-agent centres (unused by the lattice kernel: a (N, 1, dim) placeholder) and
+        active counts (all P)."""
+        return (np.zeros((num_agents, 1, self.dim)),
+                np.full(num_agents, self.num_neurons, dtype=np.int64))
 
     def centers(self) -> NDArray:
         """(P, dim) lattice centres in the network's neuron order."""
@@ -132,3 +140,129 @@ def gaussian_features(Z: ArrayLike, centers: ArrayLike, eta: ArrayLike) -> NDArr
         u = (Z[lo : lo + chunk, None, :] - centers[None]) / eta[None]
         out[lo : lo + chunk] = np.exp(-np.einsum("tpd,tpd->tp", u, u))
     return out[0] if single else out
+
+
+@njit(cache=True)
+def trajectory_features(z, centers, active, inv_eta2, cutoff2, out):
+    """S_k(z) for the first ``active`` centres, truncated: 0 where the exponent > cutoff2.
+
+    Truncation changes every feature by less than exp(-cutoff2). The distance sum stops
+    early once it passes the cutoff, so far centres cost a few flops.
+    """
+    dim = z.size
+    for p in range(active):
+        acc = 0.0
+        for d in range(dim):
+            u = z[d] - centers[p, d]
+            acc += u * u * inv_eta2[d]
+            if acc > cutoff2:
+                break
+        out[p] = np.exp(-acc) if acc <= cutoff2 else 0.0
+
+
+@njit(cache=True)
+def allocate_centres(q, dq, centers, active, inv_scale2, spacing2):
+    """Add z_i = (q_i, dq_i) as a new centre of agent i when no centre of i lies within
+    ``spacing`` (in scaled units). Newest centres are searched first: the orbit returns
+    to where it was, so a near centre is usually found after a few comparisons."""
+    N, n = q.shape
+    pmax = centers.shape[1]
+    z = np.empty(2 * n)
+    for i in range(N):
+        for j in range(n):
+            z[j] = q[i, j]
+            z[n + j] = dq[i, j]
+        near = False
+        for p in range(active[i] - 1, -1, -1):
+            acc = 0.0
+            for d in range(2 * n):
+                u = z[d] - centers[i, p, d]
+                acc += u * u * inv_scale2[d]
+                if acc > spacing2:
+                    break
+            if acc <= spacing2:
+                near = True
+                break
+        if not near and active[i] < pmax:
+            centers[i, active[i]] = z
+            active[i] += 1
+
+
+class TrajectoryRBF:
+    """Gaussian RBF network whose centres are allocated along each agent's visited path.
+
+    A dense lattice needs nodes^(2n) neurons (16.7 M for a 6-DOF arm); the Gaussians are
+    local, so only neurons near the orbit matter (the paper's partial-PE argument). Here an
+    agent gains a centre at its current Z whenever no centre lies within ``spacing`` (in
+    units of ``scale``), up to ``max_neurons``; features are evaluated only where
+    ``|(Z - mu) / eta|^2 <= cutoff^2`` (error per feature < exp(-cutoff^2)). Time and
+    memory per step are bounded by ``max_neurons`` whatever the DOF.
+
+    Args:
+        dim: Input dimension 2n.
+        scale: (dim,) per-dimension scale [rad, rad/s] (e.g. the leader orbit's half-range).
+        width: Gaussian width in units of ``scale``; eta_d = width * scale_d.
+        spacing: Allocation distance in units of ``scale``.
+        max_neurons: Centres per agent at most.
+        cutoff: Truncation radius in widths.
+        initial_centers: Optional (P0, dim) centres every agent starts with.
+        allocate: Allocate new centres while running (False: keep the initial ones).
+    """
+
+    kind = "trajectory"
+
+    def __init__(self, dim: int, scale: ArrayLike, width: float = 0.5, spacing: float = 0.25,
+                 max_neurons: int = 1000, cutoff: float = 4.0,
+                 initial_centers: ArrayLike | None = None, allocate: bool = True) -> None:
+        self.dim = int(dim)
+        self.scale = np.broadcast_to(np.asarray(scale, dtype=float), (self.dim,)).copy()
+        if np.any(~np.isfinite(self.scale)) or np.any(self.scale <= 0):
+            raise ConfigError("network.scale", f"must be finite and > 0, got "
+                                               f"{self.scale.tolist()}")
+        for key, value in (("network.width", width), ("network.spacing", spacing),
+                           ("network.cutoff", cutoff)):
+            if not value > 0:
+                raise ConfigError(key, f"must be > 0, got {value}")
+        if int(max_neurons) != max_neurons or max_neurons < 1:
+            raise ConfigError("network.max_neurons", f"must be a positive integer, got "
+                                                     f"{max_neurons}")
+        self.width, self.spacing, self.cutoff = float(width), float(spacing), float(cutoff)
+        self.max_neurons = int(max_neurons)
+        self.eta = self.width * self.scale
+        self.inv_eta2 = 1.0 / self.eta**2
+        self.inv_scale2 = 1.0 / self.scale**2
+        self.allocate = bool(allocate)
+        self.initial_centers = (np.zeros((0, self.dim)) if initial_centers is None
+                                else np.atleast_2d(np.asarray(initial_centers, dtype=float)))
+        if self.initial_centers.shape[1] != self.dim:
+            raise ConfigError("network", f"initial centres are {self.initial_centers.shape[1]}-D"
+                                         f", the network input is {self.dim}-D")
+        if len(self.initial_centers) > self.max_neurons:
+            raise ConfigError("network.max_neurons", f"{len(self.initial_centers)} initial "
+                                                     f"centres exceed max_neurons = "
+                                                     f"{self.max_neurons}")
+
+    @property
+    def num_neurons(self) -> int:
+        """Neuron slots per agent (the state holds this many weights per joint)."""
+        return self.max_neurons
+
+    @property
+    def truncation_bound(self) -> float:
+        """Largest change of any single feature caused by the cutoff."""
+        return float(np.exp(-self.cutoff**2))
+
+    def initial_state(self, num_agents: int) -> tuple[NDArray, NDArray]:
+        """Per-agent centres (N, max_neurons, dim) and active counts (N,)."""
+        centers = np.zeros((num_agents, self.max_neurons, self.dim))
+        p0 = len(self.initial_centers)
+        centers[:, :p0] = self.initial_centers
+        return centers, np.full(num_agents, p0, dtype=np.int64)
+
+    def features(self, z: ArrayLike, centers: ArrayLike | None = None) -> NDArray:
+        """S(z) over ``centers`` (default: the initial centres), truncated at the cutoff."""
+        c = self.initial_centers if centers is None else np.asarray(centers, dtype=float)
+        out = np.zeros(len(c))
+        trajectory_features(np.ascontiguousarray(z, dtype=float), np.ascontiguousarray(c),
+                            len(c), self.inv_eta2, self.cutoff**2, out)
+        return out

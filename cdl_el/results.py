@@ -105,11 +105,13 @@ def evaluate(scn: Scenario, res: SimulationResult, mode: str) -> Evaluation:
     models: list[learned.LearnedModel] = []
     # PD has nothing learned; a frozen (reused) run re-saves the weights it ran with.
     W_used = {"adaptive": res.W_bar, "frozen": res.W_final, "pd": None}[mode]
+    centers = res.extra.get("centers")
     if W_used is not None:
         for i, robot in enumerate(scn.robots):
-            models.append(learned.from_lattice(
-                scn.network, W_used[i], robot=robot.name, urdf=str(robot.source),
-                agent=i + 1, window=res.window if mode == "adaptive" else (0.0, 0.0)))
+            models.append(learned.from_network(
+                scn.network, W_used[i], centers[i] if centers is not None else None,
+                robot=robot.name, urdf=str(robot.source), agent=i + 1,
+                window=res.window if mode == "adaptive" else (0.0, 0.0)))
 
     # The learned model on the leader's orbit, against Pinocchio's RNEA there.
     orbit: dict[str, NDArray] = {}
@@ -124,6 +126,10 @@ def evaluate(scn: Scenario, res: SimulationResult, mode: str) -> Evaluation:
     agents = []
     for i in range(scn.N):
         entry: dict[str, Any] = {"agent": i + 1, "robot": scn.robots[i].name}
+        active = int(res.extra["active"][i]) if "active" in res.extra else None
+        entry["active_neurons"] = active
+        # Per agent: P centres of 2n coordinates and P weights per joint, float64.
+        entry["network_memory_bytes"] = None if active is None else active * 3 * scn.n * 8
         entry["estimator_settling_time"] = settling_time(
             res.t, np.maximum(res.chi_error[:, i], res.A_error[:, i]),
             mcfg["settling_threshold"]) if len(res.t) else None

@@ -1,18 +1,101 @@
 """Loading robot arms from URDF into Pinocchio models (the plant side only).
 
-A robot here is a fixed-base serial arm whose every movable joint is a 1-DOF revolute
-or prismatic joint (nq = nv). The learner never imports this module.
+A robot here is a fixed-base serial arm. Joints that are not part of the arm (grippers,
+fingers) are locked at a configured value (Pinocchio reduced model). 1-DOF revolute and
+prismatic joints enter the controller as their coordinate; a continuous (unbounded)
+joint, whose Pinocchio configuration is (cos, sin) with nq != nv, enters as its angle:
+:meth:`Robot.configuration` maps the controller's angles to Pinocchio's configuration.
+
+The arms of example-robot-data are loaded from the package's data (version 6 ships the
+URDFs and meshes only; the Python loaders moved to example-robot-data-loaders, which pins
+the data to 5.0). We depend on the data alone and build the models ourselves with
+Pinocchio, so the newest data is used and meshes resolve offline from the installed
+package. The learner never imports this module.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import re
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass, field
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
 import pinocchio as pin
 
 from .errors import RobotError
+
+#: Joint names matching this are not part of the arm and are locked by default.
+DEFAULT_LOCK_PATTERN = r"(finger|gripper|hand_joint)"
+
+
+@dataclass(frozen=True)
+class RobotSpec:
+    """An arm of example-robot-data.
+
+    Attributes:
+        urdf: Path below the package's ``robots`` folder.
+        ready: A nominal ("ready") pose of the arm's unlocked joints [rad], or None for the
+            middle of the joint range (neutral where unlimited).
+        description: One line for ``cdl-el robots``.
+    """
+
+    urdf: str
+    ready: tuple[float, ...] | None = None
+    description: str = ""
+
+
+ROBOTS: dict[str, RobotSpec] = {
+    "ur3": RobotSpec("ur_description/urdf/ur3_robot.urdf",
+                     (0.0, -1.2, 1.2, -1.57, -1.57, 0.0), "Universal Robots UR3, 6 DOF"),
+    "ur5": RobotSpec("ur_description/urdf/ur5_robot.urdf",
+                     (0.0, -1.2, 1.2, -1.57, -1.57, 0.0), "Universal Robots UR5, 6 DOF"),
+    "ur10": RobotSpec("ur_description/urdf/ur10_robot.urdf",
+                      (0.0, -1.2, 1.2, -1.57, -1.57, 0.0), "Universal Robots UR10, 6 DOF"),
+    "panda": RobotSpec("panda_description/urdf/panda.urdf",
+                       (0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785),
+                       "Franka Emika Panda, 7 DOF (fingers locked)"),
+    "z1": RobotSpec("z1_description/urdf/z1.urdf", (0.0, 1.0, -1.0, 0.0, 0.0, 0.0),
+                    "Unitree Z1, 6 DOF (gripper locked)"),
+    "xarm7": RobotSpec("xarm_description/urdf/xarm7.urdf",
+                       (0.0, 0.0, 0.0, 1.0, 0.0, 1.0, 0.0), "UFactory xArm7, 7 DOF"),
+    "so100": RobotSpec("so_arm_description/urdf/so100.urdf", None,
+                       "SO-ARM100, 5 DOF (gripper locked)"),
+    "so101": RobotSpec("so_arm_description/urdf/so101.urdf", None,
+                       "SO-ARM101, 5 DOF (gripper locked)"),
+    "double_pendulum": RobotSpec("double_pendulum_description/urdf/double_pendulum.urdf",
+                                 (0.0, 0.0), "planar double pendulum, 2 DOF"),
+    "double_pendulum_continuous": RobotSpec(
+        "double_pendulum_description/urdf/double_pendulum_continuous.urdf", (0.0, 0.0),
+        "planar double pendulum with continuous joints, 2 DOF"),
+    "kinova": RobotSpec("kinova_description/robots/kinova.urdf", None,
+                        "Kinova Jaco2 6 DOF (three continuous joints)"),
+}
+
+
+@lru_cache(maxsize=1)
+def example_robot_data_share() -> Path:
+    """The ``share`` folder holding ``example-robot-data/robots`` (the meshes' package root)."""
+    from importlib import metadata
+
+    try:
+        dist = metadata.distribution("example-robot-data")
+    except metadata.PackageNotFoundError:
+        raise RobotError("example-robot-data is not installed; pip install "
+                         "'example-robot-data>=6'") from None
+    share = Path(str(dist.locate_file("cmeel.prefix/share")))
+    if not (share / "example-robot-data" / "robots").is_dir():
+        raise RobotError(f"example-robot-data is installed but has no robots folder at {share}")
+    return share
+
+
+def robot_urdf_path(name: str) -> Path:
+    """URDF file of the example-robot-data arm ``name``."""
+    if name not in ROBOTS:
+        raise RobotError(f"unknown robot '{name}'; 'cdl-el robots' lists the available ones: "
+                         f"{', '.join(sorted(ROBOTS))}")
+    return example_robot_data_share() / "example-robot-data" / "robots" / ROBOTS[name].urdf
 
 
 @dataclass
@@ -21,74 +104,188 @@ class Robot:
 
     Attributes:
         name: The URDF's robot name.
-        source: Path of the URDF it was loaded from.
-        model: Pinocchio model (fixed base).
-        visual_model: Pinocchio geometry model of the visuals (may be empty).
+        source: Path of the URDF it was loaded from (for visuals and provenance).
+        model: Pinocchio model (fixed base, locked joints removed).
+        locked: Names and values of the joints locked out of the arm.
+        urdf_text: The URDF the model was built from (after any per-agent scaling).
+        parameters: Per-link masses [kg] and scale factors actually used.
     """
 
     name: str
     source: Path
     model: pin.Model
-    visual_model: pin.GeometryModel | None = None
+    locked: dict[str, float] = field(default_factory=dict)
+    urdf_text: str = ""
+    parameters: dict = field(default_factory=dict)
+    package_dirs: list[str] = field(default_factory=list)
 
     @property
     def dof(self) -> int:
-        """Number of actuated joints n."""
+        """Number of actuated joints n (= nv)."""
         return self.model.nv
+
+    @property
+    def has_continuous_joints(self) -> bool:
+        return self.model.nq != self.model.nv
 
     @property
     def joint_names(self) -> list[str]:
         return [str(name) for name in list(self.model.names)[1:]]
 
-    @property
-    def position_limits(self) -> tuple[np.ndarray, np.ndarray]:
-        return self.model.lowerPositionLimit.copy(), self.model.upperPositionLimit.copy()
+    def configuration(self, theta: np.ndarray) -> np.ndarray:
+        """Pinocchio configuration (nq,) of joint coordinates theta (nv,) [rad or m]."""
+        if not self.has_continuous_joints:
+            return np.asarray(theta, dtype=float)
+        return pin.integrate(self.model, pin.neutral(self.model), np.asarray(theta, float))
+
+    def angle_limits(self) -> tuple[np.ndarray, np.ndarray]:
+        """Lower and upper limits per joint coordinate; +-inf where unlimited."""
+        lo, hi = np.full(self.dof, -np.inf), np.full(self.dof, np.inf)
+        for j in range(1, self.model.njoints):
+            joint = self.model.joints[j]
+            if joint.nq == joint.nv:
+                a = self.model.lowerPositionLimit[joint.idx_q]
+                b = self.model.upperPositionLimit[joint.idx_q]
+                if b > a and np.isfinite(a) and np.isfinite(b) and (b - a) < 1e6:
+                    lo[joint.idx_v], hi[joint.idx_v] = a, b
+        return lo, hi
+
+    def nominal(self, ready: tuple[float, ...] | None = None) -> np.ndarray:
+        """A nominal pose: ``ready`` if given, else the middle of each joint's range (0 where
+        unlimited)."""
+        if ready is not None:
+            q = np.asarray(ready, dtype=float)
+            if q.shape != (self.dof,):
+                raise RobotError(f"ready pose of '{self.name}' has {q.size} values, the arm "
+                                 f"has {self.dof} joints")
+            return q
+        lo, hi = self.angle_limits()
+        mid = np.where(np.isfinite(lo) & np.isfinite(hi), 0.5 * (lo + hi), 0.0)
+        return mid
 
 
-def load_urdf(path: str | Path, *, with_visuals: bool = False) -> Robot:
+def _check_structure(root: ET.Element, where: str) -> None:
+    """Refuse floating bases and closed chains before Pinocchio sees the file."""
+    joints = root.findall("joint")
+    children: dict[str, str] = {}
+    for joint in joints:
+        jtype = joint.get("type", "")
+        jname = joint.get("name", "?")
+        if jtype in ("floating", "planar"):
+            raise RobotError(f"{where}: joint '{jname}' is {jtype}; only fixed-base arms are "
+                             "supported (remove the floating joint or fix the base)")
+        child = joint.find("child")
+        if child is not None:
+            link = child.get("link", "")
+            if link in children:
+                raise RobotError(f"{where}: link '{link}' is the child of both "
+                                 f"'{children[link]}' and '{jname}' (a closed chain); only "
+                                 "serial/tree arms are supported")
+            children[link] = jname
+
+
+def load_urdf_text(
+    text: str,
+    where: str,
+    source: Path | None = None,
+    *,
+    lock: str | None = DEFAULT_LOCK_PATTERN,
+    lock_values: dict[str, float] | None = None,
+    package_dirs: list[str] | None = None,
+) -> Robot:
+    """Build a fixed-base arm from URDF text (see :func:`load_urdf`)."""
+    try:
+        root = ET.fromstring(text)
+    except ET.ParseError as exc:
+        raise RobotError(f"URDF file '{where}' is not well-formed XML: {exc}") from None
+    if root.tag != "robot":
+        raise RobotError(f"URDF file '{where}' has root element <{root.tag}>, expected <robot>")
+    _check_structure(root, f"URDF '{where}'")
+    try:
+        model = pin.buildModelFromXML(text)
+    except Exception as exc:  # Pinocchio raises plain RuntimeError/ValueError
+        msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise RobotError(f"Pinocchio cannot build a model from '{where}': {msg}") from None
+    for j in range(1, model.njoints):
+        if model.joints[j].nv != 1:
+            raise RobotError(f"URDF '{where}': joint '{model.names[j]}' has "
+                             f"{model.joints[j].nv} DOF; only 1-DOF joints are supported")
+    locked: dict[str, float] = {}
+    lock_values = dict(lock_values or {})
+    names = [str(n) for n in model.names]
+    for name in lock_values:
+        if name not in names:
+            raise RobotError(f"URDF '{where}': cannot lock joint '{name}', which does not "
+                             f"exist; joints: {', '.join(names[1:])}")
+    lock_ids = []
+    q_lock = pin.neutral(model)
+    for j in range(1, model.njoints):
+        name = names[j]
+        if name in lock_values or (lock and re.search(lock, name)):
+            joint = model.joints[j]
+            if joint.nq != 1:
+                raise RobotError(f"URDF '{where}': cannot lock continuous joint '{name}'")
+            value = float(lock_values.get(name, max(0.0, model.lowerPositionLimit[joint.idx_q])))
+            q_lock[joint.idx_q] = value
+            locked[name] = value
+            lock_ids.append(j)
+    if lock_ids:
+        model = pin.buildReducedModel(model, lock_ids, q_lock)
+    if model.nv == 0:
+        raise RobotError(f"URDF '{where}' has no movable joint{' left after locking' if locked else ''}; "
+                         "an arm needs at least one")
+    masses = {str(model.names[j]): float(model.inertias[j].mass) for j in range(1, model.njoints)}
+    return Robot(name=str(root.get("name", Path(where).stem)), source=source or Path(where),
+                 model=model, locked=locked, urdf_text=text,
+                 parameters={"joint_body_masses": masses},
+                 package_dirs=list(package_dirs or []))
+
+
+def load_urdf(
+    path: str | Path,
+    *,
+    lock: str | None = DEFAULT_LOCK_PATTERN,
+    lock_values: dict[str, float] | None = None,
+) -> Robot:
     """Load a fixed-base serial arm from ``path``.
 
+    Args:
+        path: URDF file.
+        lock: Regular expression; joints whose name matches are locked (None: lock none).
+        lock_values: Joint name -> locked value [rad or m] (locks that joint too).
+
     Raises:
-        RobotError: the file is missing, is not valid XML/URDF, or is not a serial arm
-            with only 1-DOF joints.
+        RobotError: the file is missing, is not valid XML/URDF, has a floating base or a
+            closed chain, or no movable joint.
     """
     path = Path(path)
     if not path.is_file():
         raise RobotError(f"URDF file '{path}' does not exist; check the path in robots.urdf")
     text = path.read_text(errors="replace")
+    dirs = [str(path.parent)]
     try:
-        import xml.etree.ElementTree as ET
+        dirs.append(str(example_robot_data_share()))
+    except RobotError:
+        pass
+    return load_urdf_text(text, str(path), path, lock=lock, lock_values=lock_values,
+                          package_dirs=dirs)
 
-        root = ET.fromstring(text)
-    except ET.ParseError as exc:
-        raise RobotError(f"URDF file '{path}' is not well-formed XML: {exc}") from None
-    if root.tag != "robot":
-        raise RobotError(f"URDF file '{path}' has root element <{root.tag}>, expected <robot>")
+
+def load_robot(name: str, *, lock_values: dict[str, float] | None = None) -> Robot:
+    """An arm of example-robot-data by name (``cdl-el robots`` lists them)."""
+    return load_urdf(robot_urdf_path(name), lock_values=lock_values)
+
+
+def visual_model(robot: Robot) -> pin.GeometryModel | None:
+    """The robot's visual geometry, or None (with a warning) when meshes are missing."""
+    import warnings
+
     try:
-        model = pin.buildModelFromXML(text)
-    except Exception as exc:  # Pinocchio raises plain RuntimeError/ValueError
-        msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise RobotError(f"Pinocchio cannot build a model from '{path}': {msg}") from None
-    if model.nv == 0:
-        raise RobotError(f"URDF '{path}' has no movable joint; an arm needs at least one")
-    if model.nq != model.nv:
-        raise RobotError(
-            f"URDF '{path}' has joints with nq != nv (continuous or multi-DOF joints); "
-            "only 1-DOF revolute/prismatic joints are supported here"
-        )
-    for j in range(1, model.njoints):
-        if model.joints[j].nv != 1:
-            raise RobotError(
-                f"URDF '{path}': joint '{model.names[j]}' has {model.joints[j].nv} DOF; "
-                "only 1-DOF joints are supported"
-            )
-    visual_model = None
-    if with_visuals:
-        try:
-            visual_model = pin.buildGeomFromUrdf(
-                model, str(path), pin.GeometryType.VISUAL, package_dirs=[str(path.parent)]
-            )
-        except Exception:
-            visual_model = None
-    return Robot(name=str(root.get("name", path.stem)), source=path, model=model,
-                 visual_model=visual_model)
+        full = pin.buildModelFromXML(robot.urdf_text)
+        geom = pin.buildGeomFromUrdfString(full, robot.urdf_text, pin.GeometryType.VISUAL,
+                                           package_dirs=robot.package_dirs)
+    except Exception as exc:
+        warnings.warn(f"visuals of '{robot.name}' unavailable ({str(exc).splitlines()[0]}); "
+                      "showing no meshes", stacklevel=2)
+        return None
+    return geom

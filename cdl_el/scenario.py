@@ -7,16 +7,18 @@ one initial condition per agent, per-joint gains of length n.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from .errors import ConfigError, LeaderError, RobotError
 from .graph import Graph, default_edges
-from .leader import Leader
+from .heterogeneity import scale_urdf
+from .leader import Leader, periodic_leader
 from .plant import Plant
-from .rbf import LatticeRBF
-from .robots import Robot, load_urdf
+from .rbf import LatticeRBF, TrajectoryRBF
+from .robots import ROBOTS, Robot, load_urdf, load_urdf_text, robot_urdf_path
 from .simulator import ClosedLoop, Gains
 
 
@@ -29,7 +31,7 @@ class Scenario:
     plant: Plant
     leader: Leader
     graph: Graph
-    network: LatticeRBF
+    network: LatticeRBF | TrajectoryRBF
     gains: Gains
     q0: np.ndarray
     dq0: np.ndarray
@@ -44,14 +46,15 @@ class Scenario:
     def n(self) -> int:
         return self.plant.n
 
-    def closed_loop(self, W0: np.ndarray | None = None, adapt: bool = True) -> ClosedLoop:
+    def closed_loop(self, W0: list[np.ndarray] | np.ndarray | None = None, adapt: bool = True,
+                    centers0: list[np.ndarray] | None = None) -> ClosedLoop:
         return ClosedLoop(self.plant, self.leader, self.graph, self.network, self.gains,
-                          self.q0, self.dq0, W0=W0, adapt=adapt)
+                          self.q0, self.dq0, W0=W0, adapt=adapt, centers0=centers0)
 
 
-def _per_agent(key: str, value: Any, N: int, n: int, default: float = 0.0) -> np.ndarray:
+def _per_agent(key: str, value: Any, N: int, n: int, default: Any = 0.0) -> np.ndarray:
     if value is None:
-        return np.full((N, n), default)
+        return np.tile(np.broadcast_to(np.asarray(default, dtype=float), (n,)), (N, 1))
     arr = np.asarray(value, dtype=float)
     if arr.ndim == 1:
         if arr.shape != (n,):
@@ -90,45 +93,135 @@ def _check_memory(N: int, n: int, P: int, duration: float, dt: float, record_eve
                                                     "simulation.record_rate or the duration")
 
 
+def _load_robots(cfg: dict[str, Any]) -> tuple[list[Robot], list[tuple[float, ...] | None]]:
+    """One Robot per agent, varied by robots.heterogeneity/payload with simulation.seed."""
+    rc = cfg["robots"]
+    N = rc["agents"]
+    if rc["urdf"] is not None:
+        sources = [("urdf", p) for p in rc["urdf"]]
+    else:
+        sources = [("name", n) for n in rc["name"]]
+    sources = sources * N if len(sources) == 1 else sources
+    base: dict[tuple[str, str], Robot] = {}
+    for src in sources:
+        if src not in base:
+            path = Path(src[1]) if src[0] == "urdf" else robot_urdf_path(src[1])
+            base[src] = load_urdf(path, lock=rc["lock_pattern"] or None,
+                                  lock_values=rc["lock"])
+    vary = rc["heterogeneity"] > 0 or rc["payload"] > 0
+    rng = np.random.default_rng(cfg["simulation"]["seed"])
+    robots, ready = [], []
+    for src in sources:
+        robot = base[src]
+        ready.append(ROBOTS[src[1]].ready if src[0] == "name" else None)
+        if vary:
+            text, params = scale_urdf(robot.urdf_text, rc["heterogeneity"], rc["payload"], rng)
+            robot = load_urdf_text(text, str(robot.source), robot.source,
+                                   lock=rc["lock_pattern"] or None, lock_values=rc["lock"],
+                                   package_dirs=robot.package_dirs)
+            robot.parameters.update(params)
+        robots.append(robot)
+    return robots, ready
+
+
+def _leader(cfg: dict[str, Any], robot: Robot, ready: tuple[float, ...] | None,
+            n: int) -> Leader:
+    lc = cfg["leader"]
+    if lc["A0"] is not None:
+        A0 = np.asarray(lc["A0"], dtype=float)
+        if A0.shape != (2 * n, 2 * n):
+            raise ConfigError("leader.A0", f"must be 2n x 2n = {2 * n} x {2 * n} for robots "
+                                           f"with n = {n} joints, got {A0.shape[0]} x "
+                                           f"{A0.shape[1]}")
+        if len(lc["chi0"]) != 2 * n:
+            raise ConfigError("leader.chi0", f"must have 2n = {2 * n} entries, got "
+                                             f"{len(lc['chi0'])}")
+        return Leader(A0, lc["chi0"])
+    nominal = (robot.nominal(ready) if lc["nominal"] == "ready"
+               else _per_joint("leader.nominal", lc["nominal"], n))
+    amplitude = _per_joint("leader.amplitude", lc["amplitude"], n)
+    harmonics = (None if lc["harmonics"] is None
+                 else _per_joint("leader.harmonics", lc["harmonics"], n))
+    if lc["harmonics"] is None:
+        harmonics = np.array([(j + 2) // 2 for j in range(n)], dtype=float)
+        amplitude = amplitude / harmonics  # the same velocity amplitude on every joint
+    phase = None if lc["phase"] is None else _per_joint("leader.phase", lc["phase"], n)
+    lo, hi = robot.angle_limits()
+    room = np.minimum(nominal - lo, hi - nominal)
+    if np.any(room <= 0):
+        bad = int(np.argmin(room))
+        raise ConfigError("leader.nominal", f"joint {bad + 1} ({robot.joint_names[bad]}) is "
+                                            f"at or beyond its limits [{lo[bad]:g}, "
+                                            f"{hi[bad]:g}]")
+    amplitude = np.minimum(amplitude, 0.8 * room)  # stay inside the joint limits
+    A0, chi0 = periodic_leader(nominal, amplitude, lc["frequency"], harmonics, phase)
+    lc["nominal"], lc["amplitude"] = nominal.tolist(), amplitude.tolist()
+    lc["harmonics"] = [int(h) for h in (harmonics if harmonics is not None
+                                        else [(j + 2) // 2 for j in range(n)])]
+    return Leader(A0, chi0)
+
+
+def _orbit_Z(leader: Leader, samples: int = 720) -> np.ndarray:
+    """(samples, 2n) leader (q, dq) over one slowest period (or 20 s if not periodic)."""
+    T = leader.slowest_period if np.isfinite(leader.slowest_period) else 20.0
+    q, dq, _ = leader.reference(leader.state(np.linspace(0.0, T, samples)))
+    return np.concatenate([q, dq], axis=1)
+
+
+def _network(cfg: dict[str, Any], leader: Leader, n: int) -> LatticeRBF | TrajectoryRBF:
+    nc = cfg["network"]
+    dim = 2 * n
+    kind = nc["type"]
+    if kind == "auto":
+        kind = "lattice" if nc["nodes"] ** dim <= 4096 else "trajectory"
+        nc["type"] = kind
+    Z = _orbit_Z(leader)
+    if kind == "lattice":
+        lo, hi = Z.min(axis=0), Z.max(axis=0)
+        pad = nc["margin"] * np.maximum(hi - lo, 1e-3) + 1e-3
+        lower = lo - pad if nc["lower"] == "orbit" else _per_joint("network.lower",
+                                                                   nc["lower"], dim)
+        upper = hi + pad if nc["upper"] == "orbit" else _per_joint("network.upper",
+                                                                   nc["upper"], dim)
+        net = LatticeRBF(dim, nc["nodes"], lower, upper,
+                         _per_joint("network.eta", nc["eta"], dim))
+        nc["lower"], nc["upper"] = net.lower.tolist(), net.upper.tolist()
+        return net
+    if nc["scale"] == "orbit":
+        half = 0.5 * (Z.max(axis=0) - Z.min(axis=0))
+        s_q, s_dq = max(half[:n].max(), 1e-3), max(half[n:].max(), 1e-3)
+        scale = np.r_[np.full(n, s_q), np.full(n, s_dq)]
+        nc["scale"] = scale.tolist()
+    else:
+        scale = _per_joint("network.scale", nc["scale"], dim)
+    return TrajectoryRBF(dim, scale, nc["width"], nc["spacing"], nc["max_neurons"],
+                         nc["cutoff"])
+
+
 def build(cfg: dict[str, Any]) -> Scenario:
     """Load the robots and build leader, graph, network and gains; fills defaults into cfg."""
     N = cfg["robots"]["agents"]
-    urdfs = cfg["robots"]["urdf"]
-    paths = urdfs * N if len(urdfs) == 1 else urdfs
-    cache: dict[str, Robot] = {}
-    robots = []
-    for p in paths:
-        if p not in cache:
-            cache[p] = load_urdf(p)
-        robots.append(cache[p])
+    robots, ready = _load_robots(cfg)
     plant = Plant(robots)
     n = plant.n
-    A0 = np.asarray(cfg["leader"]["A0"], dtype=float)
-    if A0.shape != (2 * n, 2 * n):
-        raise ConfigError("leader.A0", f"must be 2n x 2n = {2 * n} x {2 * n} for robots with "
-                                       f"n = {n} joints, got {A0.shape[0]} x {A0.shape[1]}")
-    if len(cfg["leader"]["chi0"]) != 2 * n:
-        raise ConfigError("leader.chi0", f"must have 2n = {2 * n} entries, got "
-                                         f"{len(cfg['leader']['chi0'])}")
-    leader = Leader(A0, cfg["leader"]["chi0"])
+    leader = _leader(cfg, robots[0], ready[0], n)
     if cfg["graph"]["edges"] is None:
         cfg["graph"]["edges"] = [list(e) for e in default_edges(N)]
     graph = Graph(N, cfg["graph"]["edges"])
-    net_cfg = cfg["network"]
-    dim = 2 * n
-    network = LatticeRBF(
-        dim, net_cfg["nodes"],
-        _per_joint("network.lower", net_cfg["lower"], dim),
-        _per_joint("network.upper", net_cfg["upper"], dim),
-        _per_joint("network.eta", net_cfg["eta"], dim),
-    )
+    network = _network(cfg, leader, n)
     c = cfg["controller"]
+    if c["reference_velocity"] == "xhat2" and not np.allclose(
+            leader.A0[:n], np.hstack([np.zeros((n, n)), np.eye(n)])):
+        raise ConfigError("controller.reference_velocity", "'xhat2' needs a leader whose "
+                                                           "x02 = x01' (A0 = [[0, I], ...]); "
+                                                           "use 'estimator_derivative'")
     gains = Gains(
         beta1=cfg["estimator"]["beta1"], beta2=cfg["estimator"]["beta2"], lam=c["lambda"],
         K=_per_joint("controller.K", c["K"], n), Gamma=c["Gamma"], sigma=c["sigma"],
         use_xhat2=c["reference_velocity"] == "xhat2",
     )
-    q0 = _per_agent("initial.q", cfg["initial"]["q"], N, n)
+    q_start = leader.reference(leader.chi0)[0]
+    q0 = _per_agent("initial.q", cfg["initial"]["q"], N, n, default=q_start)
     dq0 = _per_agent("initial.dq", cfg["initial"]["dq"], N, n)
     cfg["initial"]["q"], cfg["initial"]["dq"] = q0.tolist(), dq0.tolist()
     sim = cfg["simulation"]

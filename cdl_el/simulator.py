@@ -23,15 +23,17 @@ import numpy as np
 from numba import njit
 from numpy.typing import NDArray
 
-from .controller import control_law
+from .controller import control_law, network_features
 from .estimator import estimator_rhs, estimator_second_derivative
 from .graph import Graph
 from .leader import Leader
 from .plant import Plant
-from .rbf import LatticeRBF
+from .rbf import LatticeRBF, TrajectoryRBF, allocate_centres
 
 #: Steps per precomputed block of leader states.
 LEADER_BLOCK = 2048
+#: Steps between allocation checks of a trajectory network (10 ms at dt = 1e-3).
+ALLOCATE_EVERY = 10
 
 
 @dataclass(frozen=True)
@@ -86,12 +88,13 @@ class SimulationResult:
 
 @njit(cache=True)
 def learner_rhs(
-    x, kprev, c, xs, dims, fparams, chi0, A0, in_ptr, in_src, in_w, grid, inv_eta2, K,
-    kout, tau, S, e, r, y, dxhat,
+    x, kprev, c, xs, dims, fparams, chi0, A0, in_ptr, in_src, in_w, grid, inv_eta2, centers,
+    active, K, kout, tau, S, e, r, y, dxhat,
 ):
     """One RK4 stage without the plant: xs = x + c kprev, then kout = f(xs) except q''.
 
-    ``dims`` = (N, n, P, adapt, use_xhat2); ``fparams`` = (beta1, beta2, lam, Gamma, sigma).
+    ``dims`` = (N, n, P, adapt, use_xhat2, network kind);
+    ``fparams`` = (beta1, beta2, lam, Gamma, sigma, cutoff^2).
     Writes tau (N, n) for the plant call and e, r, y = W^T S for recording.
     """
     N, n, P = dims[0], dims[1], dims[2]
@@ -116,8 +119,9 @@ def learner_rhs(
     kA = kout[oA:oW].reshape((N, m, m))
     kW = kout[oW:].reshape((N, n, P))
     estimator_rhs(chihat, Ahat, chi0, A0, in_ptr, in_src, in_w, fparams[0], fparams[1], kchi, kA)
-    control_law(q, dq, chihat, kchi, W, grid, inv_eta2, fparams[2], K, fparams[3], fparams[4],
-                adapt, use_xhat2, S, tau, kW, e, r, y)
+    network_features(q, dq, dims[5], grid, inv_eta2, centers, active, fparams[5], S)
+    control_law(q, dq, chihat, kchi, W, S, active, fparams[2], K, fparams[3], fparams[4],
+                adapt, use_xhat2, tau, kW, e, r, y)
     dxhat[:] = kchi
 
 
@@ -136,10 +140,12 @@ class ClosedLoop:
         plant: Ground truth (used only for q'').
         leader: The virtual leader.
         graph: Communication graph (Assumption 2 already checked).
-        network: The RBF lattice shared in structure by all agents (input 2n).
+        network: The RBF network design shared by all agents (input 2n): a full lattice, or
+            centres allocated along each agent's own path.
         gains: Design parameters.
         q0, dq0: (N, n) initial joint positions [rad] and velocities [rad/s].
         W0: (N, P, n) initial weights (default zeros), in the saved-model layout.
+        centers0: For a trajectory network, (N, P0, 2n) initial centres per agent (reuse).
         adapt: Integrate the weights (False freezes W0: reuse or PD baseline).
     """
 
@@ -148,12 +154,13 @@ class ClosedLoop:
         plant: Plant,
         leader: Leader,
         graph: Graph,
-        network: LatticeRBF,
+        network: LatticeRBF | TrajectoryRBF,
         gains: Gains,
         q0: NDArray,
         dq0: NDArray,
         W0: NDArray | None = None,
         adapt: bool = True,
+        centers0: list[NDArray] | None = None,
     ) -> None:
         self.plant, self.leader, self.graph, self.network, self.gains = (
             plant, leader, graph, network, gains)
@@ -172,9 +179,15 @@ class ClosedLoop:
         self.x0 = np.zeros(self.offsets[-1])
         self._view(self.x0, 0)[:] = np.asarray(q0, dtype=float).reshape(N, n)
         self._view(self.x0, 1)[:] = np.asarray(dq0, dtype=float).reshape(N, n)
+        self.centers, self.active = network.initial_state(N)
+        if centers0 is not None:
+            for i, c in enumerate(centers0):
+                self.centers[i, : len(c)] = c
+                self.active[i] = len(c)
         if W0 is not None:
-            self._view(self.x0, 4)[:] = np.asarray(W0, dtype=float).reshape(
-                N, self.P, n).transpose(0, 2, 1)
+            for i, w in enumerate(W0):
+                w = np.asarray(w, dtype=float)
+                self._view(self.x0, 4)[i, :, : w.shape[0]] = w.T
 
     def _view(self, x: NDArray, block: int) -> NDArray:
         lo, hi = self.offsets[block], self.offsets[block + 1]
@@ -225,11 +238,19 @@ class ClosedLoop:
         e, r, y = (np.zeros((N, n)) for _ in range(3))
         dxhat = np.zeros((N, m))
         d2xhat = np.zeros((N, m))
-        dims = np.array([N, n, P, int(self.adapt), int(g.use_xhat2)], dtype=np.int64)
-        fparams = np.array([g.beta1, g.beta2, g.lam, g.Gamma, g.sigma])
+        kind = 0 if net.kind == "lattice" else 1
+        dims = np.array([N, n, P, int(self.adapt), int(g.use_xhat2), kind], dtype=np.int64)
+        cutoff2 = net.cutoff**2 if kind else 0.0
+        fparams = np.array([g.beta1, g.beta2, g.lam, g.Gamma, g.sigma, cutoff2])
+        centers, active = self.centers, self.active
+        grow = kind == 1 and net.allocate and self.adapt
+        if kind == 0:
+            grid, inv_eta2 = net.grid, net.inv_eta2
+        else:
+            grid, inv_eta2 = np.zeros((2 * n, 1)), net.inv_eta2
+            spacing2 = net.spacing**2
         K = np.ascontiguousarray(np.broadcast_to(np.asarray(g.K, dtype=float), (n,)))
         A0 = np.ascontiguousarray(self.leader.A0)
-        grid, inv_eta2 = net.grid, net.inv_eta2
         in_ptr, in_src, in_w = graph.in_ptr, graph.in_src, graph.in_weight
         sq = slice(self.offsets[0], self.offsets[1])
         sdq = slice(self.offsets[1], self.offsets[2])
@@ -253,10 +274,14 @@ class ClosedLoop:
                 chi_block = self.leader.states_on_grid(step * dt, 0.5 * dt, count)
             t = step * dt
             is_record = step % record_every == 0
+            if grow and step % ALLOCATE_EVERY == 0:
+                allocate_centres(self._view(x, 0), self._view(x, 1), centers, active,
+                                 net.inv_scale2, spacing2)
             for s in range(4):
                 chi0 = chi_block[2 * local + (0, 1, 1, 2)[s]]
                 learner_rhs(x, ks[s - 1], coeffs[s], xs, dims, fparams, chi0, A0, in_ptr,
-                            in_src, in_w, grid, inv_eta2, K, ks[s], tau, S, e, r, y, dxhat)
+                            in_src, in_w, grid, inv_eta2, centers, active, K, ks[s], tau, S,
+                            e, r, y, dxhat)
                 if s == 0 and is_record:
                     ok = self._record(k_rec, x, rec, chi_err, A_err, chi0, e, r, y, tau,
                                       dxhat, d2xhat, ks[0], divergence_bound)
@@ -295,6 +320,8 @@ class ClosedLoop:
             W_bar=(W_sum / n_window).transpose(0, 2, 1).copy() if n_window else None,
             window=(float(window[0]), float(window[1])), window_samples=n_window,
             status=status, message=message, wall_time=wall, steps=min(step, steps),
+            extra={"centers": [centers[i, : active[i]].copy() for i in range(N)]
+                   if kind else None, "active": active.copy()},
         )
 
     def _record(self, k, x, rec, chi_err, A_err, chi0, e, r, y, tau, dxhat, d2xhat, k0,

@@ -48,7 +48,7 @@ def test_paper_config_holds_the_paper_parameters():
         (lambda r: r["leader"].update(A0=[[0, 1], [1]]), "leader.A0", "same non-zero length"),
         (lambda r: r["learning"].update(window=[250.0, 400.0]), "learning.window",
          "ends after the run"),
-        (lambda r: r["robots"].pop("urdf"), "robots.urdf", "is required"),
+        (lambda r: r["robots"].pop("urdf"), "robots.urdf", "give exactly one of"),
         (lambda r: r["controller"].update(mode="fast"), "controller.mode", "must be one of"),
     ],
 )

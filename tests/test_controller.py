@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from cdl_el.controller import control_law
+from cdl_el.controller import control_law, network_features
 from cdl_el.rbf import LatticeRBF, gaussian_features
 
 
@@ -23,8 +23,11 @@ def test_control_law_matches_equations():
     for use_xhat2 in (False, True):
         out = {k: np.zeros((N, n)) for k in ("tau", "e", "r", "y")}
         S, dW = np.zeros((N, P)), np.zeros((N, n, P))
-        control_law(q, dq, chihat, dchihat, W, net.grid, net.inv_eta2, lam, K, Gamma, sigma,
-                    True, use_xhat2, S, out["tau"], dW, out["e"], out["r"], out["y"])
+        active = np.full(N, P)
+        network_features(q, dq, 0, net.grid, net.inv_eta2, np.zeros((N, 1, 2 * n)), active,
+                         0.0, S)
+        control_law(q, dq, chihat, dchihat, W, S, active, lam, K, Gamma, sigma,
+                    True, use_xhat2, out["tau"], dW, out["e"], out["r"], out["y"])
         for i in range(N):
             s = gaussian_features(np.r_[q[i], dq[i]], net.centers(), net.eta)
             e = q[i] - chihat[i, :n]
@@ -44,8 +47,10 @@ def test_frozen_weights_do_not_adapt():
     W = np.ones((1, 1, net.num_neurons))
     S, dW = np.zeros((1, net.num_neurons)), np.full((1, 1, net.num_neurons), 5.0)
     tau, e, r, y = (np.zeros((1, 1)) for _ in range(4))
+    active = np.array([net.num_neurons])
+    network_features(np.zeros((1, 1)), np.zeros((1, 1)), 0, net.grid, net.inv_eta2,
+                     np.zeros((1, 1, 2)), active, 0.0, S)
     control_law(np.zeros((1, 1)), np.zeros((1, 1)), np.zeros((1, 2)), np.zeros((1, 2)), W,
-                net.grid, net.inv_eta2, 2.0, np.array([10.0]), 10.0, 1e-3, False, False,
-                S, tau, dW, e, r, y)
+                S, active, 2.0, np.array([10.0]), 10.0, 1e-3, False, False, tau, dW, e, r, y)
     assert np.all(dW == 0)
     assert tau[0, 0] == pytest.approx(S.sum(), rel=1e-14)
