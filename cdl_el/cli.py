@@ -19,7 +19,7 @@ from typing import Any
 from . import __version__
 from .errors import CdlError, ConfigError
 
-VERBS = ("run",)
+VERBS = ("run", "robots")
 
 EXIT_OK, EXIT_INPUT, EXIT_DIVERGED, EXIT_INTERRUPTED = 0, 2, 3, 130
 
@@ -28,7 +28,7 @@ def _run_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="cdl-el",
         description="Composite distributed learning and synchronization of robot-arm networks.",
-        epilog="Verbs: run (default). 'cdl-el run --help' lists the run options.",
+        epilog="Verbs: run (default), robots (list the example-robot-data arms).",
     )
     p.add_argument("config", nargs="?", default=None,
                    help="scenario TOML file or bundled scenario name (default: paper_2dof)")
@@ -38,7 +38,13 @@ def _run_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
                    help="override a config key, e.g. --set controller.lambda=4 (repeatable)")
     p.add_argument("--urdf", type=Path, metavar="PATH", help="use N copies of this arm")
-    p.add_argument("--agents", type=int, metavar="N", help="number of agents (with --urdf)")
+    p.add_argument("--robot", metavar="NAME",
+                   help="use N copies of an example-robot-data arm ('cdl-el robots' lists them)")
+    p.add_argument("--agents", type=int, metavar="N",
+                   help="number of agents (with --urdf or --robot)")
+    p.add_argument("--heterogeneity", type=float, metavar="F",
+                   help="scale each agent's link masses/inertias by factors in [1-F, 1+F]")
+    p.add_argument("--seed", type=int, metavar="S", help="seed for the heterogeneity draw")
     p.add_argument("--reuse", type=Path, metavar="RUN_DIR",
                    help="load that run's learned models, freeze the weights (no adaptation)")
     p.add_argument("--controller", choices=("adaptive", "pd"), default=None,
@@ -73,19 +79,44 @@ def _apply_cli(raw: dict[str, Any], args: argparse.Namespace) -> None:
     if args.agents is not None and args.agents < 1:
         raise ConfigError("--agents", f"must be >= 1, got {args.agents}")
     robots = raw.setdefault("robots", {})
-    urdf_list = robots.get("urdf")
-    old_n = robots.get("agents") or (len(urdf_list) if isinstance(urdf_list, list) else 1)
-    if args.urdf is not None:
-        robots["urdf"] = [str(args.urdf.resolve())]
+    src_list = robots.get("urdf", robots.get("name"))
+    old_n = robots.get("agents") or (len(src_list) if isinstance(src_list, list) else 1)
+    if args.urdf is not None and args.robot is not None:
+        raise ConfigError("--robot", "give either --urdf or --robot, not both")
+    if args.heterogeneity is not None:
+        robots["heterogeneity"] = args.heterogeneity
+    if args.seed is not None:
+        raw.setdefault("simulation", {})["seed"] = args.seed
+    if args.urdf is not None or args.robot is not None:
+        robots.pop("urdf", None)
+        robots.pop("name", None)
+        if args.urdf is not None:
+            robots["urdf"] = [str(args.urdf.resolve())]
+        else:
+            robots["name"] = [args.robot]
         robots["agents"] = args.agents if args.agents is not None else old_n
     elif args.agents is not None:
-        urdfs = robots.get("urdf", [])
-        urdfs = [urdfs] if isinstance(urdfs, str) else urdfs
-        if len(urdfs) not in (1, args.agents):
-            raise ConfigError("--agents", f"the config lists {len(urdfs)} URDFs; give --urdf "
-                                          "to run N copies of one arm")
+        srcs = robots.get("urdf", robots.get("name", []))
+        srcs = [srcs] if isinstance(srcs, str) else srcs
+        if len(srcs) not in (1, args.agents):
+            raise ConfigError("--agents", f"the config lists {len(srcs)} robots; give --urdf "
+                                          "or --robot to run N copies of one arm")
         robots["agents"] = args.agents
     new_n = robots.get("agents")
+    if (args.urdf is not None or args.robot is not None) and "leader" in raw and raw[
+            "leader"].get("A0") is not None:
+        # Another arm may have another DOF: keep the config's explicit leader only if it fits
+        # (checked later); else fall back to the periodic leader around the arm's ready pose.
+        from .robots import load_robot, load_urdf
+
+        arm = load_urdf(args.urdf) if args.urdf is not None else load_robot(args.robot)
+        if len(raw["leader"]["A0"]) != 2 * arm.dof:
+            for key in ("A0", "chi0"):
+                raw["leader"].pop(key, None)
+            raw.pop("initial", None)
+            net = raw.get("network", {})
+            for key in ("lower", "upper"):
+                net.pop(key, None)
     if new_n is not None and new_n != old_n:
         # A different number of agents: cycle the initial conditions and use the default
         # topology unless the config's edges still fit.
@@ -158,6 +189,7 @@ def run(args: argparse.Namespace) -> int:
     scn = build(cfg)
     mode = cfg["controller"]["mode"]
     W0 = None
+    centers0 = None
     if mode == "frozen":
         if args.reuse is None:
             raise ConfigError("controller.mode", "'frozen' needs --reuse RUN_DIR")
@@ -165,7 +197,9 @@ def run(args: argparse.Namespace) -> int:
         for i, model in enumerate(models):
             learned.check_compatible(model, scn.network, scn.n, scn.robots[i].name,
                                      f"--reuse {args.reuse}/learned/agent_{i + 1}.npz")
-        W0 = np.stack([m.weights for m in models])
+        W0 = [m.weights for m in models]
+        if scn.network.kind == "trajectory":
+            centers0 = [m.centers for m in models]
         cfg["controller"]["reused_from"] = str(Path(args.reuse).resolve())
     out = args.out if args.out is not None else _default_out(cfg["scenario"]["name"])
     if out.exists():
@@ -187,7 +221,7 @@ def run(args: argparse.Namespace) -> int:
             last[0] = t
 
     with _StopFlag() as stop:
-        loop = scn.closed_loop(W0=W0, adapt=(mode == "adaptive"))
+        loop = scn.closed_loop(W0=W0, adapt=(mode == "adaptive"), centers0=centers0)
         res = loop.run(duration, sim["dt"], scn.record_every, scn.window,
                        sim["divergence_bound"], progress=progress, should_stop=stop)
     if bar is not None:
@@ -230,6 +264,21 @@ def summary_table(metrics: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def robots_command(argv: list[str]) -> int:
+    """``cdl-el robots``: the example-robot-data arms that load, with their DOF."""
+    p = argparse.ArgumentParser(prog="cdl-el robots",
+                                description="List the example-robot-data arms cdl-el can run.")
+    p.parse_args(argv)
+    from .robots import ROBOTS, load_robot
+
+    print(f"{'name':<28} {'DOF':>3}  {'locked joints':<36} description")
+    for name, spec in sorted(ROBOTS.items()):
+        robot = load_robot(name)
+        locked = ", ".join(f"{k}={v:g}" for k, v in robot.locked.items()) or "-"
+        print(f"{name:<28} {robot.dof:>3}  {locked:<36} {spec.description}")
+    return EXIT_OK
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``cdl-el`` console script; returns the exit code."""
     argv = list(sys.argv[1:] if argv is None else argv)
@@ -241,6 +290,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         if verb == "run":
             args = _run_parser().parse_args(argv)
             return run(args)
+        if verb == "robots":
+            return robots_command(argv)
         raise AssertionError(verb)  # pragma: no cover
     except CdlError as exc:
         if debug:

@@ -255,6 +255,7 @@ SCHEMA: dict[str, dict[str, tuple[Checker, Any]]] = {
     "estimator": {
         "beta1": (real(0.0, strict_lo=True), 1.0),
         "beta2": (real(0.0, strict_lo=True), 1.0),
+        "initial": (string(("zero", "own_position")), "zero"),
     },
     "controller": {
         "mode": (string(("adaptive", "frozen", "pd")), "adaptive"),
@@ -271,8 +272,8 @@ SCHEMA: dict[str, dict[str, tuple[Checker, Any]]] = {
         "upper": (or_literal(real_or_list(), "orbit"), "orbit"),
         "margin": (real(0.0), 0.2),
         "eta": (real_or_list(0.0, strict_lo=True), 0.8),
-        "width": (real(0.0, strict_lo=True), 0.5),
-        "spacing": (real(0.0, strict_lo=True), 0.25),
+        "width": (real(0.0, strict_lo=True), 1.5),
+        "spacing": (real(0.0, strict_lo=True), 0.3),
         "max_neurons": (integer(1), 1000),
         "cutoff": (real(0.0, strict_lo=True), 4.0),
         "scale": (or_literal(real_or_list(0.0, strict_lo=True), "orbit"), "orbit"),

@@ -70,10 +70,10 @@ def scale_urdf(text: str, heterogeneity: float, payload: float,
     tip = None
     if payload > 0:
         tip = _tip_link(robot)
-        I = 1e-6 * np.eye(3)
+        point = 1e-6 * np.eye(3)  # a point mass, regularised so the tensor stays valid
         robot.links.append(yourdfpy.Link(
             name="cdl_payload",
-            inertial=yourdfpy.Inertial(origin=np.eye(4), mass=float(payload), inertia=I)))
+            inertial=yourdfpy.Inertial(origin=np.eye(4), mass=float(payload), inertia=point)))
         robot.joints.append(yourdfpy.Joint(name="cdl_payload_joint", type="fixed", parent=tip,
                                            child="cdl_payload", origin=np.eye(4)))
     out = urdf.write_xml_string()

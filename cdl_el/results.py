@@ -201,6 +201,7 @@ def write_run(out: Path, scn: Scenario, ev: Evaluation, figures: bool = True) ->
         write_npz(tmp / "trajectory.npz", ev.trajectory, compress=True)
         for model in ev.models:
             model.save(tmp / "learned" / f"agent_{model.agent}.npz")
+        _write_robots(tmp / "robots", scn)
         if figures and len(ev.trajectory["t"]) > 1:
             from .plots import write_figures
 
@@ -210,6 +211,18 @@ def write_run(out: Path, scn: Scenario, ev: Evaluation, figures: bool = True) ->
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return out
+
+
+def _write_robots(folder: Path, scn: Scenario) -> None:
+    """Each agent's URDF (after any heterogeneity scaling) and the parameters used."""
+    folder.mkdir()
+    params = []
+    for i, robot in enumerate(scn.robots, start=1):
+        (folder / f"agent_{i}.urdf").write_text(robot.urdf_text)
+        params.append({"agent": i, "robot": robot.name, "source": str(robot.source),
+                       "dof": robot.dof, "joints": robot.joint_names, "locked": robot.locked,
+                       **robot.parameters})
+    (folder / "parameters.json").write_text(json.dumps(_jsonable(params), indent=2) + "\n")
 
 
 def _jsonable(obj: Any) -> Any:

@@ -15,6 +15,7 @@ package. The learner never imports this module.
 
 from __future__ import annotations
 
+import contextlib
 import re
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
@@ -184,6 +185,56 @@ def _check_structure(root: ET.Element, where: str) -> None:
             children[link] = jname
 
 
+def _lock_joints(root: ET.Element, where: str, pattern: str | None,
+                 values: dict[str, float]) -> dict[str, float]:
+    """Turn the locked joints of the URDF tree into fixed joints at their locked value.
+
+    Editing the URDF (rather than Pinocchio's reduced model) keeps every frame name
+    unique and gives visuals and dynamics the same locked pose. A revolute joint locked at
+    v becomes a fixed joint with origin ``origin * Rot(axis, v)``; a prismatic one
+    ``origin * Trans(axis v)``. Default value: 0, or the lower limit if 0 is outside.
+    """
+    movable = {j.get("name", ""): j for j in root.findall("joint")
+               if j.get("type") in ("revolute", "continuous", "prismatic")}
+    for name in values:
+        if name not in movable:
+            raise RobotError(f"URDF '{where}': cannot lock joint '{name}', which is not a "
+                             f"movable joint; movable joints: {', '.join(movable)}")
+    locked: dict[str, float] = {}
+    for name, joint in movable.items():
+        if not (name in values or (pattern and re.search(pattern, name, re.IGNORECASE))):
+            continue
+        limit = joint.find("limit")
+        lower = float(limit.get("lower", 0.0)) if limit is not None else 0.0
+        upper = float(limit.get("upper", 0.0)) if limit is not None else 0.0
+        value = values.get(name, 0.0 if not (upper > lower and not lower <= 0 <= upper)
+                           else lower)
+        axis_el = joint.find("axis")
+        axis = np.array([float(v) for v in (axis_el.get("xyz", "1 0 0") if axis_el is not None
+                                            else "1 0 0").split()])
+        axis = axis / np.linalg.norm(axis)
+        origin = joint.find("origin")
+        xyz = np.array([float(v) for v in (origin.get("xyz", "0 0 0") if origin is not None
+                                           else "0 0 0").split()])
+        rpy = np.array([float(v) for v in (origin.get("rpy", "0 0 0") if origin is not None
+                                           else "0 0 0").split()])
+        R = pin.rpy.rpyToMatrix(*rpy)
+        if joint.get("type") == "prismatic":
+            xyz = xyz + R @ (axis * value)
+        else:
+            R = R @ pin.AngleAxis(value, axis).matrix()
+        if origin is None:
+            origin = ET.SubElement(joint, "origin")
+        origin.set("xyz", " ".join(repr(float(v)) for v in xyz))
+        origin.set("rpy", " ".join(repr(float(v)) for v in pin.rpy.matrixToRpy(R)))
+        joint.set("type", "fixed")
+        for tag in ("axis", "limit", "dynamics", "mimic", "safety_controller"):
+            for el in joint.findall(tag):
+                joint.remove(el)
+        locked[name] = float(value)
+    return locked
+
+
 def load_urdf_text(
     text: str,
     where: str,
@@ -201,6 +252,9 @@ def load_urdf_text(
     if root.tag != "robot":
         raise RobotError(f"URDF file '{where}' has root element <{root.tag}>, expected <robot>")
     _check_structure(root, f"URDF '{where}'")
+    locked = _lock_joints(root, where, lock, dict(lock_values or {}))
+    if locked:
+        text = ET.tostring(root, encoding="unicode")
     try:
         model = pin.buildModelFromXML(text)
     except Exception as exc:  # Pinocchio raises plain RuntimeError/ValueError
@@ -210,30 +264,9 @@ def load_urdf_text(
         if model.joints[j].nv != 1:
             raise RobotError(f"URDF '{where}': joint '{model.names[j]}' has "
                              f"{model.joints[j].nv} DOF; only 1-DOF joints are supported")
-    locked: dict[str, float] = {}
-    lock_values = dict(lock_values or {})
-    names = [str(n) for n in model.names]
-    for name in lock_values:
-        if name not in names:
-            raise RobotError(f"URDF '{where}': cannot lock joint '{name}', which does not "
-                             f"exist; joints: {', '.join(names[1:])}")
-    lock_ids = []
-    q_lock = pin.neutral(model)
-    for j in range(1, model.njoints):
-        name = names[j]
-        if name in lock_values or (lock and re.search(lock, name)):
-            joint = model.joints[j]
-            if joint.nq != 1:
-                raise RobotError(f"URDF '{where}': cannot lock continuous joint '{name}'")
-            value = float(lock_values.get(name, max(0.0, model.lowerPositionLimit[joint.idx_q])))
-            q_lock[joint.idx_q] = value
-            locked[name] = value
-            lock_ids.append(j)
-    if lock_ids:
-        model = pin.buildReducedModel(model, lock_ids, q_lock)
     if model.nv == 0:
-        raise RobotError(f"URDF '{where}' has no movable joint{' left after locking' if locked else ''}; "
-                         "an arm needs at least one")
+        left = " left after locking" if locked else ""
+        raise RobotError(f"URDF '{where}' has no movable joint{left}; an arm needs at least one")
     masses = {str(model.names[j]): float(model.inertias[j].mass) for j in range(1, model.njoints)}
     return Robot(name=str(root.get("name", Path(where).stem)), source=source or Path(where),
                  model=model, locked=locked, urdf_text=text,
@@ -263,10 +296,8 @@ def load_urdf(
         raise RobotError(f"URDF file '{path}' does not exist; check the path in robots.urdf")
     text = path.read_text(errors="replace")
     dirs = [str(path.parent)]
-    try:
+    with contextlib.suppress(RobotError):  # meshes of example-robot-data, when installed
         dirs.append(str(example_robot_data_share()))
-    except RobotError:
-        pass
     return load_urdf_text(text, str(path), path, lock=lock, lock_values=lock_values,
                           package_dirs=dirs)
 

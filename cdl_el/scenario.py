@@ -48,8 +48,15 @@ class Scenario:
 
     def closed_loop(self, W0: list[np.ndarray] | np.ndarray | None = None, adapt: bool = True,
                     centers0: list[np.ndarray] | None = None) -> ClosedLoop:
+        chihat0 = None
+        if self.config["estimator"]["initial"] == "own_position":
+            # Each agent starts believing the leader is where the agent itself is (local
+            # information only); Ahat_i(0) = 0 as in the paper.
+            chihat0 = np.zeros((self.N, 2 * self.n))
+            chihat0[:, : self.n] = self.q0
         return ClosedLoop(self.plant, self.leader, self.graph, self.network, self.gains,
-                          self.q0, self.dq0, W0=W0, adapt=adapt, centers0=centers0)
+                          self.q0, self.dq0, W0=W0, adapt=adapt, centers0=centers0,
+                          chihat0=chihat0)
 
 
 def _per_agent(key: str, value: Any, N: int, n: int, default: Any = 0.0) -> np.ndarray:
@@ -116,9 +123,11 @@ def _load_robots(cfg: dict[str, Any]) -> tuple[list[Robot], list[tuple[float, ..
         ready.append(ROBOTS[src[1]].ready if src[0] == "name" else None)
         if vary:
             text, params = scale_urdf(robot.urdf_text, rc["heterogeneity"], rc["payload"], rng)
-            robot = load_urdf_text(text, str(robot.source), robot.source,
-                                   lock=rc["lock_pattern"] or None, lock_values=rc["lock"],
+            # The base text already has its locked joints fixed.
+            locked = robot.locked
+            robot = load_urdf_text(text, str(robot.source), robot.source, lock=None,
                                    package_dirs=robot.package_dirs)
+            robot.locked = locked
             robot.parameters.update(params)
         robots.append(robot)
     return robots, ready

@@ -146,6 +146,7 @@ class ClosedLoop:
         q0, dq0: (N, n) initial joint positions [rad] and velocities [rad/s].
         W0: (N, P, n) initial weights (default zeros), in the saved-model layout.
         centers0: For a trajectory network, (N, P0, 2n) initial centres per agent (reuse).
+        chihat0: (N, 2n) initial estimator states (default zeros, as in the paper).
         adapt: Integrate the weights (False freezes W0: reuse or PD baseline).
     """
 
@@ -161,6 +162,7 @@ class ClosedLoop:
         W0: NDArray | None = None,
         adapt: bool = True,
         centers0: list[NDArray] | None = None,
+        chihat0: NDArray | None = None,
     ) -> None:
         self.plant, self.leader, self.graph, self.network, self.gains = (
             plant, leader, graph, network, gains)
@@ -179,6 +181,8 @@ class ClosedLoop:
         self.x0 = np.zeros(self.offsets[-1])
         self._view(self.x0, 0)[:] = np.asarray(q0, dtype=float).reshape(N, n)
         self._view(self.x0, 1)[:] = np.asarray(dq0, dtype=float).reshape(N, n)
+        if chihat0 is not None:
+            self._view(self.x0, 2)[:] = chihat0
         self.centers, self.active = network.initial_state(N)
         if centers0 is not None:
             for i, c in enumerate(centers0):

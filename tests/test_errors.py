@@ -118,8 +118,8 @@ CASES: list[tuple[str, Callable[[Path, Path], list[str]], str]] = [
      "no movable joint"),
     ("dof-mismatch-agents", lambda t, r: [write_config(t, lambda c: c["robots"]["urdf"].__setitem__(
         2, with_urdf(t, ONE_DOF_URDF)))], "same number of joints"),
-    ("dof-mismatch-leader", lambda t, r: ["--urdf", with_urdf(t, ONE_DOF_URDF), "--agents", "5"],
-     "for robots with n = 1 joints"),
+    ("dof-mismatch-leader", lambda t, r: [write_config(t, lambda c: c["robots"].__setitem__(
+        "urdf", [with_urdf(t, ONE_DOF_URDF)] * 5))], "for robots with n = 1 joints"),
     # --- graph
     ("self-loop", lambda t, r: ["--set", "graph.edges=[[0,1,1.0],[1,1,1.0]]"], "self-loop"),
     ("unknown-node", lambda t, r: ["--set", "graph.edges=[[0,1,1.0],[1,9,1.0]]"],
