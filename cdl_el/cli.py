@@ -175,7 +175,6 @@ class _StopFlag:
 
 
 def run(args: argparse.Namespace) -> int:
-    import numpy as np
 
     from . import config as config_mod
     from . import learned

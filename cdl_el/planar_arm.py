@@ -109,8 +109,15 @@ def _link(name: str, mass: float, length: float, inertia: float, color) -> yourd
     return yourdfpy.Link(name=name, inertial=inertial, visuals=[rod, hub])
 
 
-def planar_arm_robot(params: PlanarArmParameters, name: str = "planar_arm") -> yourdfpy.Robot:
-    """The yourdfpy description of one planar two-link arm (see module docstring)."""
+_LINK_COLORS = ((0.85, 0.45, 0.10, 1.0), (0.10, 0.45, 0.85, 1.0), (0.20, 0.70, 0.30, 1.0),
+                (0.70, 0.20, 0.60, 1.0))
+
+
+def planar_chain_robot(links: list[tuple[float, float, float]], name: str) -> yourdfpy.Robot:
+    """A planar serial chain of (mass [kg], length [m], inertia [kg m^2]) links, with the
+    conventions of the module docstring (one revolute joint about -y per link)."""
+    if not links:
+        raise RobotError("a planar chain needs at least one link")
     base = yourdfpy.Link(
         name="base_link",
         visuals=[
@@ -124,37 +131,51 @@ def planar_arm_robot(params: PlanarArmParameters, name: str = "planar_arm") -> y
             )
         ],
     )
-    link1 = _link("link1", params.m1, params.l1, params.I1, (0.85, 0.45, 0.10, 1.0))
-    link2 = _link("link2", params.m2, params.l2, params.I2, (0.10, 0.45, 0.85, 1.0))
-    tip = yourdfpy.Link(name="tip")
     limit = yourdfpy.Limit(
         effort=EFFORT_LIMIT, velocity=VELOCITY_LIMIT, lower=-JOINT_LIMIT, upper=JOINT_LIMIT
     )
     axis = np.array([0.0, -1.0, 0.0])
-    joints = [
-        yourdfpy.Joint(
-            name="joint1", type="revolute", parent="base_link", child="link1",
-            origin=_origin((0.0, 0.0, 0.0)), axis=axis, limit=limit,
-        ),
-        yourdfpy.Joint(
-            name="joint2", type="revolute", parent="link1", child="link2",
-            origin=_origin((params.l1, 0.0, 0.0)), axis=axis, limit=limit,
-        ),
-        yourdfpy.Joint(
-            name="tip_joint", type="fixed", parent="link2", child="tip",
-            origin=_origin((params.l2, 0.0, 0.0)),
-        ),
-    ]
-    return yourdfpy.Robot(name=name, links=[base, link1, link2, tip], joints=joints)
+    out_links, joints = [base], []
+    parent, offset = "base_link", 0.0
+    for k, (mass, length, inertia) in enumerate(links, start=1):
+        for label, value in (("mass", mass), ("length", length), ("inertia", inertia)):
+            if not (math.isfinite(value) and value > 0):
+                raise RobotError(f"link {k} {label} = {value!r} must be a finite positive number")
+        out_links.append(_link(f"link{k}", mass, length, inertia,
+                               _LINK_COLORS[(k - 1) % len(_LINK_COLORS)]))
+        joints.append(yourdfpy.Joint(
+            name=f"joint{k}", type="revolute", parent=parent, child=f"link{k}",
+            origin=_origin((offset, 0.0, 0.0)), axis=axis, limit=limit,
+        ))
+        parent, offset = f"link{k}", length
+    out_links.append(yourdfpy.Link(name="tip"))
+    joints.append(yourdfpy.Joint(name="tip_joint", type="fixed", parent=parent, child="tip",
+                                 origin=_origin((offset, 0.0, 0.0))))
+    return yourdfpy.Robot(name=name, links=out_links, joints=joints)
 
 
-def planar_arm_urdf(params: PlanarArmParameters, name: str = "planar_arm") -> str:
-    """URDF text of one planar two-link arm, validated by yourdfpy."""
-    urdf = yourdfpy.URDF(robot=planar_arm_robot(params, name), load_meshes=False)
+def planar_arm_robot(params: PlanarArmParameters, name: str = "planar_arm") -> yourdfpy.Robot:
+    """The yourdfpy description of one planar two-link arm (see module docstring)."""
+    return planar_chain_robot(
+        [(params.m1, params.l1, params.I1), (params.m2, params.l2, params.I2)], name)
+
+
+def planar_chain_urdf(links: list[tuple[float, float, float]], name: str) -> str:
+    """URDF text of a planar chain (see :func:`planar_chain_robot`), validated by yourdfpy."""
+    return _to_text(planar_chain_robot(links, name), name)
+
+
+def _to_text(robot: yourdfpy.Robot, name: str) -> str:
+    urdf = yourdfpy.URDF(robot=robot, load_meshes=False)
     if not urdf.validate():
         raise RobotError(f"generated URDF for '{name}' failed yourdfpy validation")
     text = urdf.write_xml_string()
     return text if isinstance(text, str) else text.decode()
+
+
+def planar_arm_urdf(params: PlanarArmParameters, name: str = "planar_arm") -> str:
+    """URDF text of one planar two-link arm, validated by yourdfpy."""
+    return _to_text(planar_arm_robot(params, name), name)
 
 
 def paper_arm_name(index: int) -> str:

@@ -293,7 +293,8 @@ class ClosedLoop:
                         bad = self._first_bad_agent(x, divergence_bound)
                         status = "diverged"
                         message = (f"simulation diverged at t = {t:.3f} s, agent {bad}: state "
-                                   f"non-finite or beyond divergence_bound = {divergence_bound:g}")
+                                   f"non-finite or beyond divergence_bound = {divergence_bound:g}; "
+                                   "lower the gains (controller.K, Gamma) or simulation.dt")
                         break
                     if window[0] - 1e-9 <= t <= window[1] + 1e-9:
                         W_sum += W_view

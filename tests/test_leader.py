@@ -51,3 +51,29 @@ def test_eigenvalues_are_listed_in_the_message():
     """The error lists the eigenvalues so the user sees what is wrong."""
     with pytest.raises(LeaderError, match=r"-0\.5"):
         Leader(np.array([[-0.5, 1.0], [-1.0, -0.5]]), [1.0, 0.0])
+
+
+def test_periodic_leader_reads_off_the_absolute_reference():
+    """x01 of the generated leader is nominal + amplitude sin(h omega t + phase) exactly, and
+    A0 satisfies Assumption 1 with period 2 pi / omega."""
+    from cdl_el.leader import periodic_leader
+
+    nominal = np.array([0.1, -1.2, 1.2, -1.57, -1.57, 0.3])
+    amp = np.array([0.4, 0.4, 0.2, 0.2, 0.13, 0.13])
+    A0, chi0 = periodic_leader(nominal, amp, 0.7)
+    leader = Leader(A0, chi0)
+    t = np.linspace(0, 30, 301)
+    q = leader.reference(leader.state(t))[0]
+    h = np.array([1, 1, 2, 2, 3, 3])
+    phase = np.array([0, np.pi / 2] * 3)
+    expected = nominal + amp * np.sin(np.outer(t, 0.7 * h) + phase)
+    np.testing.assert_allclose(q, expected, atol=1e-10)
+    assert leader.slowest_period == pytest.approx(2 * np.pi / 0.7)
+
+
+def test_dependent_joint_motions_are_refused():
+    """Two joints with the same harmonic and phase cannot be read off independent states."""
+    from cdl_el.leader import periodic_leader
+
+    with pytest.raises(LeaderError, match="linearly dependent"):
+        periodic_leader([0.0, 0.0, 0.0], 0.3, 1.0, harmonics=[1, 1, 1], phase=[0.0, 0.0, 1.0])

@@ -48,3 +48,39 @@ def test_bad_lattice_parameters():
         LatticeRBF(2, eta=0.0)
     with pytest.raises(ConfigError, match=r"network\.upper"):
         LatticeRBF(2, lower=1.0, upper=1.0)
+
+
+def test_trajectory_network_with_lattice_centres_matches_dense_within_bound():
+    """The truncated network holding the paper lattice's centres gives the dense lattice's
+    features to within its stated truncation bound exp(-cutoff^2)."""
+    from cdl_el.rbf import TrajectoryRBF
+
+    dense = LatticeRBF(4)
+    for cutoff in (2.0, 3.0, 4.0):
+        sparse = TrajectoryRBF(4, scale=0.8, width=1.0, max_neurons=256, cutoff=cutoff,
+                               initial_centers=dense.centers(), allocate=False)
+        np.testing.assert_allclose(sparse.eta, dense.eta)
+        rng = np.random.default_rng(1)
+        worst = 0.0
+        for _ in range(50):
+            z = rng.uniform(-1.3, 1.3, 4)
+            worst = max(worst, np.abs(sparse.features(z) - dense.features(z)).max())
+        assert worst <= sparse.truncation_bound
+        assert worst > 0 or cutoff > 3.0
+
+
+def test_allocation_follows_the_path_and_respects_the_cap():
+    """Centres are added only when no centre lies within the spacing; never beyond the cap."""
+    from cdl_el.rbf import TrajectoryRBF, allocate_centres
+
+    net = TrajectoryRBF(2, scale=1.0, spacing=0.1, max_neurons=30)
+    centers, active = net.initial_state(1)
+    t = np.linspace(0, 2 * np.pi, 2000)
+    for k in range(len(t)):  # one lap of a unit circle
+        allocate_centres(np.array([[np.cos(t[k])]]), np.array([[np.sin(t[k])]]), centers,
+                         active, net.inv_scale2, net.spacing**2)
+    first_lap = int(active[0])
+    assert 25 <= first_lap <= 30  # circumference 2 pi / spacing 0.1 ~ 63, capped at 30
+    c = centers[0, :first_lap]
+    d = np.linalg.norm(c[:, None] - c[None], axis=2) + np.eye(first_lap)
+    assert d.min() > 0.1 - 1e-12

@@ -77,3 +77,18 @@ def test_both_reference_velocity_variants_track(variant):
     q_ref = scn.leader.state(res.t)[:, :2]
     err = np.linalg.norm(res.q - q_ref[:, None], axis=2)
     assert err[-300:].max() < 0.05
+
+
+def test_truncated_network_reproduces_dense_closed_loop():
+    """20 s of the paper scenario with the dense lattice and with the trajectory network
+    holding the same 256 centres (cutoff 5, feature error < 1.4e-11): same q to 1e-7 rad."""
+    from cdl_el.rbf import TrajectoryRBF
+    from cdl_el.simulator import ClosedLoop
+
+    scn = paper(20.0)
+    dense = scn.closed_loop().run(20.0, 1e-3, 10)
+    sparse_net = TrajectoryRBF(4, scale=0.8, width=1.0, max_neurons=256, cutoff=5.0,
+                               initial_centers=scn.network.centers(), allocate=False)
+    loop = ClosedLoop(scn.plant, scn.leader, scn.graph, sparse_net, scn.gains, scn.q0, scn.dq0)
+    sparse = loop.run(20.0, 1e-3, 10)
+    assert np.abs(dense.q - sparse.q).max() < 1e-7
