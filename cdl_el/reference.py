@@ -1,0 +1,133 @@
+"""A straightforward reference implementation of the closed loop (plain NumPy, no tricks).
+
+One function per equation of SPEC sections 3-4, the RBF evaluated by its direct formula
+on the lattice centres, one Pinocchio ABA call per agent, and a textbook RK4 on a dict of
+arrays. It exists to be obviously right and to be the baseline every speed figure of the
+fast path (:mod:`cdl_el.simulator`) is a ratio against; a test proves both give the same
+trajectory. Lattice networks only.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .graph import Graph
+from .leader import Leader
+from .plant import Plant
+from .rbf import LatticeRBF, gaussian_features
+from .simulator import Gains
+
+
+def estimator_state_rhs(chihat, Ahat, chi0, adjacency, beta1):
+    """chihat_i' = Ahat_i chihat_i + beta1 sum_j a_ij (chihat_j - chihat_i), chihat_0 = chi0."""
+    nodes = np.vstack([chi0[None], chihat])  # node 0 is the leader
+    consensus = adjacency @ nodes - adjacency.sum(axis=1, keepdims=True) * chihat
+    return np.einsum("iab,ib->ia", Ahat, chihat) + beta1 * consensus
+
+
+def estimator_matrix_rhs(Ahat, A0, adjacency, beta2):
+    """Ahat_i' = beta2 sum_j a_ij (Ahat_j - Ahat_i), Ahat_0 = A0."""
+    nodes = np.concatenate([A0[None], Ahat])
+    consensus = np.einsum("ij,jab->iab", adjacency, nodes)
+    return beta2 * (consensus - adjacency.sum(axis=1)[:, None, None] * Ahat)
+
+
+def tracking_error(q, chihat, n):
+    """e_i = q_i - xhat_i1."""
+    return q - chihat[:, :n]
+
+
+def reference_velocity(dchihat, chihat, e, lam, n, use_xhat2):
+    """qr_i' = d/dt xhat_i1 - lambda e_i (or xhat_i2 - lambda e_i)."""
+    v = chihat[:, n:] if use_xhat2 else dchihat[:, :n]
+    return v - lam * e
+
+
+def filtered_error(dq, dqr):
+    """r_i = q_i' - qr_i'."""
+    return dq - dqr
+
+
+def rbf_features(q, dq, centers, eta):
+    """S(Z_i), Z_i = (q_i, q_i'), by the direct Gaussian formula; (N, P)."""
+    return gaussian_features(np.concatenate([q, dq], axis=1), centers, eta)
+
+
+def control_torque(W, S, r, K):
+    """tau_i = What_i^T S(Z_i) - K r_i, with W (N, P, n)."""
+    return np.einsum("ipj,ip->ij", W, S) - K * r
+
+
+def weight_rhs(W, S, r, Gamma, sigma):
+    """What_ij' = -Gamma (S(Z_i) r_ij + sigma What_ij)."""
+    return -Gamma * (S[:, :, None] * r[:, None, :] + sigma * W)
+
+
+def plant_acceleration(plant: Plant, q, dq, tau):
+    """q_i'' = ABA_i(q_i, q_i', tau_i), one call per agent."""
+    return plant.acceleration_per_agent(q, dq, tau)
+
+
+@dataclass
+class ReferenceResult:
+    t: NDArray
+    q: NDArray
+    dq: NDArray
+    wall_time: float
+    steps: int
+
+
+def simulate(plant: Plant, leader: Leader, graph: Graph, network: LatticeRBF, gains: Gains,
+             q0: NDArray, dq0: NDArray, duration: float, dt: float = 1e-3,
+             record_every: int = 10, adapt: bool = True) -> ReferenceResult:
+    """RK4 of the closed loop; records t, q, dq every ``record_every`` steps."""
+    N, n = plant.N, plant.n
+    m = 2 * n
+    adjacency = graph.adjacency()
+    centers, eta = network.centers(), network.eta
+    K = np.broadcast_to(np.asarray(gains.K, dtype=float), (n,))
+    state = {
+        "q": np.array(q0, dtype=float), "dq": np.array(dq0, dtype=float),
+        "chihat": np.zeros((N, m)), "Ahat": np.zeros((N, m, m)),
+        "W": np.zeros((N, network.num_neurons, n)),
+    }
+
+    def rhs(t, s):
+        chi0 = leader.state(t)
+        dchihat = estimator_state_rhs(s["chihat"], s["Ahat"], chi0, adjacency, gains.beta1)
+        dAhat = estimator_matrix_rhs(s["Ahat"], leader.A0, adjacency, gains.beta2)
+        e = tracking_error(s["q"], s["chihat"], n)
+        dqr = reference_velocity(dchihat, s["chihat"], e, gains.lam, n, gains.use_xhat2)
+        r = filtered_error(s["dq"], dqr)
+        S = rbf_features(s["q"], s["dq"], centers, eta)
+        tau = control_torque(s["W"], S, r, K)
+        dW = weight_rhs(s["W"], S, r, gains.Gamma, gains.sigma) if adapt else 0 * s["W"]
+        ddq = plant_acceleration(plant, s["q"], s["dq"], tau)
+        return {"q": s["dq"], "dq": ddq, "chihat": dchihat, "Ahat": dAhat, "W": dW}
+
+    def add(s, k, h):
+        return {key: s[key] + h * k[key] for key in s}
+
+    steps = int(round(duration / dt))
+    ts, qs, dqs = [], [], []
+    started = time.perf_counter()
+    for step in range(steps + 1):
+        t = step * dt
+        if step % record_every == 0:
+            ts.append(t)
+            qs.append(state["q"].copy())
+            dqs.append(state["dq"].copy())
+        if step == steps:
+            break
+        k1 = rhs(t, state)
+        k2 = rhs(t + dt / 2, add(state, k1, dt / 2))
+        k3 = rhs(t + dt / 2, add(state, k2, dt / 2))
+        k4 = rhs(t + dt, add(state, k3, dt))
+        state = {key: state[key] + dt / 6 * (k1[key] + 2 * k2[key] + 2 * k3[key] + k4[key])
+                 for key in state}
+    wall = time.perf_counter() - started
+    return ReferenceResult(np.array(ts), np.array(qs), np.array(dqs), wall, steps)
