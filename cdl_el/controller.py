@@ -66,9 +66,18 @@ def control_law(
             r[i, j] = dq[i, j] - (v - lam * e[i, j])
         # W is stored (N, n, P): the neuron index is contiguous, so these loops vectorise.
         for j in range(n):
-            acc = 0.0
-            for p in range(P):
-                acc += W[i, j, p] * S[i, p]
+            # Four partial sums break the add-latency chain of the dot product while keeping
+            # strict IEEE arithmetic (no fastmath): the same bits on every machine.
+            a0 = a1 = a2 = a3 = 0.0
+            p4 = P - P % 4
+            for p in range(0, p4, 4):
+                a0 += W[i, j, p] * S[i, p]
+                a1 += W[i, j, p + 1] * S[i, p + 1]
+                a2 += W[i, j, p + 2] * S[i, p + 2]
+                a3 += W[i, j, p + 3] * S[i, p + 3]
+            for p in range(p4, P):
+                a0 += W[i, j, p] * S[i, p]
+            acc = (a0 + a1) + (a2 + a3)
             y[i, j] = acc
             tau[i, j] = acc - K[j] * r[i, j]
             if adapt:

@@ -14,12 +14,14 @@ window happen outside the kernels; the true H is evaluated after the run.
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
+import pinocchio as pin
 from numba import njit
 from numpy.typing import NDArray
 
@@ -88,16 +90,20 @@ class SimulationResult:
 
 @njit(cache=True)
 def learner_rhs(
-    x, kprev, c, xs, dims, fparams, chi0, A0, in_ptr, in_src, in_w, grid, inv_eta2, centers,
-    active, K, kout, tau, S, e, r, y, dxhat,
+    x, kprev, c, xs, dims, fparams, chi_block, rowref, stage, A0, in_ptr, in_src, in_w, grid,
+    inv_eta2, centers, active, K, kout, tau, S, e, r, y, dxhat,
 ):
     """One RK4 stage without the plant: xs = x + c kprev, then kout = f(xs) except q''.
+
+    The leader's state at this stage is ``chi_block[rowref[0] + (0, 1, 1, 2)[stage]]``
+    (exact states on the half-step grid, precomputed per block).
 
     ``dims`` = (N, n, P, adapt, use_xhat2, network kind);
     ``fparams`` = (beta1, beta2, lam, Gamma, sigma, cutoff^2).
     Writes tau (N, n) for the plant call and e, r, y = W^T S for recording.
     """
     N, n, P = dims[0], dims[1], dims[2]
+    chi0 = chi_block[rowref[0] + (stage + 1) // 2]
     adapt = dims[3] != 0
     use_xhat2 = dims[4] != 0
     m = 2 * n
@@ -269,6 +275,20 @@ class ClosedLoop:
         chi_block = np.empty((0, m))
         block_start = 0
 
+        rowref = np.zeros(1, dtype=np.int64)
+        xq, xdq, tauf = xs[sq], xs[sdq], tau.reshape(-1)
+        kd = [k[sdq] for k in ks]
+        # The plant call: one merged ABA (continuous joints need the angle -> (cos, sin) map).
+        accel = (plant.acceleration if plant.continuous
+                 else functools.partial(pin.aba, plant.merged, plant.merged_data))
+        comb_args = (x, dt, ks[0], ks[1], ks[2], ks[3])
+
+        def stage_args(block: NDArray) -> list[tuple]:
+            return [(x, ks[s - 1], coeffs[s], xs, dims, fparams, block, rowref, s, A0, in_ptr,
+                     in_src, in_w, grid, inv_eta2, centers, active, K, ks[s], tau, S, e, r, y,
+                     dxhat) for s in range(4)]
+
+        a0 = a1 = a2 = a3 = None
         while step <= steps:
             local = step - block_start
             if local * 2 + 2 >= len(chi_block):
@@ -276,44 +296,43 @@ class ClosedLoop:
                 local = 0
                 count = 2 * min(LEADER_BLOCK, steps - step + 1) + 1
                 chi_block = self.leader.states_on_grid(step * dt, 0.5 * dt, count)
-            t = step * dt
-            is_record = step % record_every == 0
+                a0, a1, a2, a3 = stage_args(chi_block)
+            rowref[0] = 2 * local
             if grow and step % ALLOCATE_EVERY == 0:
                 allocate_centres(self._view(x, 0), self._view(x, 1), centers, active,
                                  net.inv_scale2, spacing2)
-            for s in range(4):
-                chi0 = chi_block[2 * local + (0, 1, 1, 2)[s]]
-                learner_rhs(x, ks[s - 1], coeffs[s], xs, dims, fparams, chi0, A0, in_ptr,
-                            in_src, in_w, grid, inv_eta2, centers, active, K, ks[s], tau, S,
-                            e, r, y, dxhat)
-                if s == 0 and is_record:
-                    ok = self._record(k_rec, x, rec, chi_err, A_err, chi0, e, r, y, tau,
-                                      dxhat, d2xhat, ks[0], divergence_bound)
-                    if not ok:
-                        bad = self._first_bad_agent(x, divergence_bound)
-                        status = "diverged"
-                        message = (f"simulation diverged at t = {t:.3f} s, agent {bad}: state "
-                                   f"non-finite or beyond divergence_bound = {divergence_bound:g}; "
-                                   "lower the gains (controller.K, Gamma) or simulation.dt")
-                        break
-                    if window[0] - 1e-9 <= t <= window[1] + 1e-9:
-                        W_sum += W_view
-                        n_window += 1
-                    k_rec += 1
-                    if progress is not None:
-                        progress(t)
-                    if should_stop is not None and should_stop():
-                        status, message = "interrupted", f"interrupted at t = {t:.3f} s"
-                        break
-                    if step == steps:
-                        break
-                ks[s][sdq] = plant.acceleration(xs[sq], xs[sdq], tau.ravel())
-            else:
-                if step < steps:
-                    rk4_combine(x, dt, ks[0], ks[1], ks[2], ks[3])
-                step += 1
-                continue
-            break
+            learner_rhs(*a0)
+            if step % record_every == 0:
+                t = step * dt
+                chi0 = chi_block[2 * local]
+                if not self._record(k_rec, x, rec, chi_err, A_err, chi0, e, r, y, tau, dxhat,
+                                    d2xhat, ks[0], divergence_bound):
+                    bad = self._first_bad_agent(x, divergence_bound)
+                    status = "diverged"
+                    message = (f"simulation diverged at t = {t:.3f} s, agent {bad}: state "
+                               f"non-finite or beyond divergence_bound = {divergence_bound:g}; "
+                               "lower the gains (controller.K, Gamma) or simulation.dt")
+                    break
+                if window[0] - 1e-9 <= t <= window[1] + 1e-9:
+                    W_sum += W_view
+                    n_window += 1
+                k_rec += 1
+                if progress is not None:
+                    progress(t)
+                if should_stop is not None and should_stop():
+                    status, message = "interrupted", f"interrupted at t = {t:.3f} s"
+                    break
+                if step == steps:
+                    break
+            kd[0][:] = accel(xq, xdq, tauf)
+            learner_rhs(*a1)
+            kd[1][:] = accel(xq, xdq, tauf)
+            learner_rhs(*a2)
+            kd[2][:] = accel(xq, xdq, tauf)
+            learner_rhs(*a3)
+            kd[3][:] = accel(xq, xdq, tauf)
+            rk4_combine(*comb_args)
+            step += 1
 
         wall = time.perf_counter() - started
         rec = {k: v[:k_rec] for k, v in rec.items()}
