@@ -29,6 +29,8 @@ def control_law(
     chihat: NDArray,
     dchihat: NDArray,
     W: NDArray,
+    Wk: NDArray,
+    c: float,
     S: NDArray,
     active: NDArray,
     lam: float,
@@ -43,12 +45,15 @@ def control_law(
     r: NDArray,
     y: NDArray,
 ) -> None:
-    """All agents' control torques and weight derivatives.
+    """All agents' control torques and weight derivatives, at weights What = W + c Wk.
+
+    Passing the RK4 stage's weights as ``W + c Wk`` (instead of materialising them) lets
+    one pass over the neurons read W and Wk and write dW: the weights are most of the state.
 
     Args:
         q, dq: (N, n) joint positions and velocities.
         chihat, dchihat: (N, 2n) estimator state and its derivative (layer 1).
-        W: (N, n, P) network weights, one row of P per joint (What_i^T, row j = What_ij).
+        W, Wk, c: (N, n, P) weights What = W + c Wk, one row of P per joint (What_i^T).
         S: (N, P) features S(Z_i), Z_i = (q_i, dq_i) (see :mod:`cdl_el.rbf`).
         active: (N,) neurons in use per agent; slots beyond hold S = 0 and W = 0.
         lam, K, Gamma, sigma: gains; K is the (n,) diagonal of the feedback matrix.
@@ -57,48 +62,72 @@ def control_law(
         tau, e, r, y: (N, n) outputs: torque, position error, filtered error, W^T S.
         dW: (N, n, P) output: weight derivatives.
     """
-    N, n = q.shape
-    for i in range(N):
-        P = active[i]
-        for j in range(n):
-            v = chihat[i, n + j] if use_xhat2 else dchihat[i, j]
-            e[i, j] = q[i, j] - chihat[i, j]
-            r[i, j] = dq[i, j] - (v - lam * e[i, j])
-        # W is stored (N, n, P): the neuron index is contiguous, so these loops vectorise.
-        for j in range(n):
-            # Four partial sums break the add-latency chain of the dot product while keeping
-            # strict IEEE arithmetic (no fastmath): the same bits on every machine.
-            a0 = a1 = a2 = a3 = 0.0
-            p4 = P - P % 4
-            for p in range(0, p4, 4):
-                a0 += W[i, j, p] * S[i, p]
-                a1 += W[i, j, p + 1] * S[i, p + 1]
-                a2 += W[i, j, p + 2] * S[i, p + 2]
-                a3 += W[i, j, p + 3] * S[i, p + 3]
-            for p in range(p4, P):
-                a0 += W[i, j, p] * S[i, p]
-            acc = (a0 + a1) + (a2 + a3)
-            y[i, j] = acc
-            tau[i, j] = acc - K[j] * r[i, j]
+    for i in range(q.shape[0]):
+        agent_control(i, q, dq, chihat, dchihat, W, Wk, c, S, active, lam, K, Gamma, sigma,
+                      adapt, use_xhat2, tau, dW, e, r, y)
+
+
+@njit(cache=True)
+def agent_control(i, q, dq, chihat, dchihat, W, Wk, c, S, active, lam, K, Gamma, sigma, adapt,
+                  use_xhat2, tau, dW, e, r, y):
+    """:func:`control_law` for agent i alone (it reads and writes row i only)."""
+    n = q.shape[1]
+    P = active[i]
+    p4 = P - P % 4
+    for j in range(n):
+        v = chihat[i, n + j] if use_xhat2 else dchihat[i, j]
+        e[i, j] = q[i, j] - chihat[i, j]
+        r[i, j] = dq[i, j] - (v - lam * e[i, j])
+    for j in range(n):
+        rj = r[i, j]
+        gr = -Gamma * rj
+        gs = -Gamma * sigma
+        # Four partial sums break the add-latency chain of the dot product while keeping
+        # strict IEEE arithmetic (no fastmath): the same bits on every machine.
+        a0 = a1 = a2 = a3 = 0.0
+        for p in range(0, p4, 4):
+            w0 = W[i, j, p] + c * Wk[i, j, p]
+            w1 = W[i, j, p + 1] + c * Wk[i, j, p + 1]
+            w2 = W[i, j, p + 2] + c * Wk[i, j, p + 2]
+            w3 = W[i, j, p + 3] + c * Wk[i, j, p + 3]
+            a0 += w0 * S[i, p]
+            a1 += w1 * S[i, p + 1]
+            a2 += w2 * S[i, p + 2]
+            a3 += w3 * S[i, p + 3]
             if adapt:
-                rj = r[i, j]
-                for p in range(P):
-                    dW[i, j, p] = -Gamma * (S[i, p] * rj + sigma * W[i, j, p])
-            else:
-                for p in range(P):
-                    dW[i, j, p] = 0.0
+                dW[i, j, p] = gr * S[i, p] + gs * w0
+                dW[i, j, p + 1] = gr * S[i, p + 1] + gs * w1
+                dW[i, j, p + 2] = gr * S[i, p + 2] + gs * w2
+                dW[i, j, p + 3] = gr * S[i, p + 3] + gs * w3
+        for p in range(p4, P):
+            w0 = W[i, j, p] + c * Wk[i, j, p]
+            a0 += w0 * S[i, p]
+            if adapt:
+                dW[i, j, p] = gr * S[i, p] + gs * w0
+        if not adapt:
+            for p in range(P):
+                dW[i, j, p] = 0.0
+        acc = (a0 + a1) + (a2 + a3)
+        y[i, j] = acc
+        tau[i, j] = acc - K[j] * rj
 
 
 @njit(cache=True)
 def network_features(q, dq, kind, grid, inv_eta2, centers, active, cutoff2, S):
     """S(Z_i) for every agent: the full lattice (kind 0) or trajectory centres (kind 1)."""
-    N, n = q.shape
+    for i in range(q.shape[0]):
+        agent_features(i, q, dq, kind, grid, inv_eta2, centers, active, cutoff2, S)
+
+
+@njit(cache=True)
+def agent_features(i, q, dq, kind, grid, inv_eta2, centers, active, cutoff2, S):
+    """:func:`network_features` for agent i alone."""
+    n = q.shape[1]
     z = np.empty(2 * n)
-    for i in range(N):
-        for j in range(n):
-            z[j] = q[i, j]
-            z[n + j] = dq[i, j]
-        if kind == 0:
-            lattice_features(z, grid, inv_eta2, S[i])
-        else:
-            trajectory_features(z, centers[i], active[i], inv_eta2, cutoff2, S[i])
+    for j in range(n):
+        z[j] = q[i, j]
+        z[n + j] = dq[i, j]
+    if kind == 0:
+        lattice_features(z, grid, inv_eta2, S[i])
+    else:
+        trajectory_features(z, centers[i], active[i], inv_eta2, cutoff2, S[i])

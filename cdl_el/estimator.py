@@ -36,29 +36,37 @@ def estimator_rhs(
     dAhat: NDArray,
 ) -> None:
     """Write chihat' (N, 2n) and Ahat' (N, 2n, 2n) for all agents into the output buffers."""
-    N, m = chihat.shape
-    for i in range(N):
-        for a in range(m):
-            s = 0.0
-            for b in range(m):
-                s += Ahat[i, a, b] * chihat[i, b]
-            dchihat[i, a] = s
-            for b in range(m):
-                dAhat[i, a, b] = 0.0
-        for e in range(in_ptr[i], in_ptr[i + 1]):
-            j = in_src[e]
-            w1 = beta1 * in_weight[e]
-            w2 = beta2 * in_weight[e]
-            if j == 0:
-                for a in range(m):
-                    dchihat[i, a] += w1 * (chi0[a] - chihat[i, a])
-                    for b in range(m):
-                        dAhat[i, a, b] += w2 * (A0[a, b] - Ahat[i, a, b])
-            else:
-                for a in range(m):
-                    dchihat[i, a] += w1 * (chihat[j - 1, a] - chihat[i, a])
-                    for b in range(m):
-                        dAhat[i, a, b] += w2 * (Ahat[j - 1, a, b] - Ahat[i, a, b])
+    for i in range(chihat.shape[0]):
+        agent_estimator(i, chihat, Ahat, chi0, A0, in_ptr, in_src, in_weight, beta1, beta2,
+                        dchihat, dAhat)
+
+
+@njit(cache=True)
+def agent_estimator(i, chihat, Ahat, chi0, A0, in_ptr, in_src, in_weight, beta1, beta2,
+                    dchihat, dAhat):
+    """:func:`estimator_rhs` for agent i alone: reads its neighbours, writes row i only."""
+    m = chihat.shape[1]
+    for a in range(m):
+        s = 0.0
+        for b in range(m):
+            s += Ahat[i, a, b] * chihat[i, b]
+        dchihat[i, a] = s
+        for b in range(m):
+            dAhat[i, a, b] = 0.0
+    for e in range(in_ptr[i], in_ptr[i + 1]):
+        j = in_src[e]
+        w1 = beta1 * in_weight[e]
+        w2 = beta2 * in_weight[e]
+        if j == 0:
+            for a in range(m):
+                dchihat[i, a] += w1 * (chi0[a] - chihat[i, a])
+                for b in range(m):
+                    dAhat[i, a, b] += w2 * (A0[a, b] - Ahat[i, a, b])
+        else:
+            for a in range(m):
+                dchihat[i, a] += w1 * (chihat[j - 1, a] - chihat[i, a])
+                for b in range(m):
+                    dAhat[i, a, b] += w2 * (Ahat[j - 1, a, b] - Ahat[i, a, b])
 
 
 @njit(cache=True)

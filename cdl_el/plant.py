@@ -2,9 +2,11 @@
 
     M_i(q) q'' + C_i(q, q') q' + g_i(q) = tau_i      =>      q'' = aba(model_i, q, q', tau)
 
-All N arms are also merged into one Pinocchio model with N independent kinematic trees
-(:func:`pinocchio.appendModel`), so one ``aba`` call serves every agent: the same
-equations, a third of the Python overhead.
+The arms are also merged into Pinocchio models with several independent kinematic trees
+(:func:`pinocchio.appendModel`), so one ``aba`` call serves many agents: the same
+equations, a fraction of the Python overhead. A merged model holds at most
+:data:`MAX_MERGED_DOF` joints, because Pinocchio's Data carries (nv, nv, nv) tensors whose
+memory grows with the cube of nv (512 MB at nv = 200).
 
 The true ``H_i = M_i qr'' + C_i qr' + g_i`` is computed here for evaluation only.
 """
@@ -19,6 +21,9 @@ from numpy.typing import NDArray
 
 from .errors import RobotError
 from .robots import Robot
+
+#: Largest number of joints in one merged model (bounds Pinocchio Data's O(nv^3) memory).
+MAX_MERGED_DOF = 64
 
 
 def _prefixed(model: pin.Model, prefix: str) -> pin.Model:
@@ -52,15 +57,20 @@ class Plant:
         self.n = robots[0].dof
         self.models = [r.model for r in robots]
         self.datas = [m.createData() for m in self.models]
-        merged = _prefixed(self.models[0], "agent1/")
-        for i, m in enumerate(self.models[1:], start=2):
-            merged = pin.appendModel(merged, _prefixed(m, f"agent{i}/"), 0, pin.SE3.Identity())
-        self.merged = merged
-        self.merged_data = merged.createData()
+        per_group = max(1, MAX_MERGED_DOF // self.n)
+        self.groups: list[tuple[int, int, pin.Model, pin.Data, NDArray]] = []
+        for lo in range(0, self.N, per_group):
+            hi = min(self.N, lo + per_group)
+            merged = _prefixed(self.models[lo], f"agent{lo + 1}/")
+            for i in range(lo + 1, hi):
+                merged = pin.appendModel(merged, _prefixed(self.models[i], f"agent{i + 1}/"), 0,
+                                         pin.SE3.Identity())
+            self.groups.append((lo * self.n, hi * self.n, merged, merged.createData(),
+                                pin.neutral(merged)))
+        self.merged, self.merged_data = self.groups[0][2], self.groups[0][3]
         # Continuous joints: the controller's coordinate is the angle; Pinocchio wants
         # (cos, sin). integrate(neutral, theta) maps one to the other for every joint type.
-        self.continuous = merged.nq != merged.nv
-        self._merged_neutral = pin.neutral(merged)
+        self.continuous = any(g[2].nq != g[2].nv for g in self.groups)
         self._neutrals = [pin.neutral(m) for m in self.models]
 
     def _config(self, agent: int, theta: NDArray) -> NDArray:
@@ -69,10 +79,17 @@ class Plant:
         return pin.integrate(self.models[agent], self._neutrals[agent], theta)
 
     def acceleration(self, q: NDArray, dq: NDArray, tau: NDArray) -> NDArray:
-        """q'' of all agents, flat (N n,), from flat q, q', tau via one merged ABA call."""
-        if self.continuous:
-            q = pin.integrate(self.merged, self._merged_neutral, q)
-        return pin.aba(self.merged, self.merged_data, q, dq, tau)
+        """q'' of all agents, flat (N n,), from flat q, q', tau: one ABA call per merged
+        group (a single call when N n <= MAX_MERGED_DOF)."""
+        if len(self.groups) == 1 and not self.continuous:
+            return pin.aba(self.merged, self.merged_data, q, dq, tau)
+        out = np.empty(self.N * self.n)
+        for lo, hi, model, data, neutral in self.groups:
+            qg = q[lo:hi]
+            if model.nq != model.nv:
+                qg = pin.integrate(model, neutral, qg)
+            out[lo:hi] = pin.aba(model, data, qg, dq[lo:hi], tau[lo:hi])
+        return out
 
     def acceleration_per_agent(self, q: NDArray, dq: NDArray, tau: NDArray) -> NDArray:
         """q'' (N, n) from (N, n) inputs, one ABA call per agent (reference path)."""
@@ -101,20 +118,19 @@ class Plant:
         shape = q.shape
         flat = [a.reshape(-1, self.N, self.n) for a in (q, dq, dqr, ddqr)]
         out = np.empty_like(flat[0])
-        # The merged model: M is block-diagonal and C, g stack, so three calls per sample
-        # serve every agent.
-        m, d = self.merged, self.merged_data
+        # Per merged group: M is block-diagonal and C, g stack, so three calls per sample
+        # serve every agent of the group.
         for t in range(out.shape[0]):
-            qt = flat[0][t].ravel()
-            if self.continuous:
-                qt = pin.integrate(m, self._merged_neutral, qt)
-            dqt = flat[1][t].ravel()
-            M = pin.crba(m, d, qt)
-            M = np.triu(M) + np.triu(M, 1).T
-            C = pin.computeCoriolisMatrix(m, d, qt, dqt)
-            g = pin.computeGeneralizedGravity(m, d, qt)
-            out[t] = (M @ flat[3][t].ravel() + C @ flat[2][t].ravel() + g).reshape(
-                self.N, self.n)
+            qt, dqt = flat[0][t].ravel(), flat[1][t].ravel()
+            dqr_t, ddqr_t = flat[2][t].ravel(), flat[3][t].ravel()
+            row = out[t].reshape(-1)
+            for lo, hi, m, d, neutral in self.groups:
+                qg = qt[lo:hi] if m.nq == m.nv else pin.integrate(m, neutral, qt[lo:hi])
+                M = pin.crba(m, d, qg)
+                M = np.triu(M) + np.triu(M, 1).T
+                C = pin.computeCoriolisMatrix(m, d, qg, dqt[lo:hi])
+                g = pin.computeGeneralizedGravity(m, d, qg)
+                row[lo:hi] = M @ ddqr_t[lo:hi] + C @ dqr_t[lo:hi] + g
         return out.reshape(shape)
 
     def inverse_dynamics(self, agent: int, q: NDArray, dq: NDArray, ddq: NDArray) -> NDArray:

@@ -25,8 +25,8 @@ import pinocchio as pin
 from numba import njit
 from numpy.typing import NDArray
 
-from .controller import control_law, network_features
-from .estimator import estimator_rhs, estimator_second_derivative
+from .controller import agent_control, agent_features
+from .estimator import agent_estimator, estimator_second_derivative
 from .graph import Graph
 from .leader import Leader
 from .plant import Plant
@@ -88,8 +88,7 @@ class SimulationResult:
     extra: dict = field(default_factory=dict)
 
 
-@njit(cache=True)
-def learner_rhs(
+def _learner_rhs(
     x, kprev, c, xs, dims, fparams, chi_block, rowref, stage, A0, in_ptr, in_src, in_w, grid,
     inv_eta2, centers, active, K, kout, tau, S, e, r, y, dxhat,
 ):
@@ -97,38 +96,48 @@ def learner_rhs(
 
     The leader's state at this stage is ``chi_block[rowref[0] + (0, 1, 1, 2)[stage]]``
     (exact states on the half-step grid, precomputed per block).
-
     ``dims`` = (N, n, P, adapt, use_xhat2, network kind);
     ``fparams`` = (beta1, beta2, lam, Gamma, sigma, cutoff^2).
-    Writes tau (N, n) for the plant call and e, r, y = W^T S for recording.
+    Writes tau (N, n) for the plant call and e, r, y = W^T S for recording. Agents are
+    independent within a stage (layer 1 reads the neighbours' stage state, never their
+    derivatives): each agent's work is one self-contained call.
     """
     N, n, P = dims[0], dims[1], dims[2]
     chi0 = chi_block[rowref[0] + (stage + 1) // 2]
     adapt = dims[3] != 0
     use_xhat2 = dims[4] != 0
+    kind = dims[5]
     m = 2 * n
-    if c != 0.0:
-        for k in range(x.size):
-            xs[k] = x[k] + c * kprev[k]
-    else:
-        xs[:] = x
     oq, odq, och = 0, N * n, 2 * N * n
     oA = och + N * m
     oW = oA + N * m * m
+    # The stage state xs = x + c kprev, except for the weights (most of the state): the
+    # control law reads them as W + c Wk directly.
+    if c != 0.0:
+        for k in range(oW):
+            xs[k] = x[k] + c * kprev[k]
+    else:
+        xs[:oW] = x[:oW]
     q = xs[oq:odq].reshape((N, n))
     dq = xs[odq:och].reshape((N, n))
     chihat = xs[och:oA].reshape((N, m))
     Ahat = xs[oA:oW].reshape((N, m, m))
-    W = xs[oW:].reshape((N, n, P))
+    W = x[oW:].reshape((N, n, P))
+    Wk = kprev[oW:].reshape((N, n, P))
     kout[oq:odq] = xs[odq:och]
     kchi = kout[och:oA].reshape((N, m))
     kA = kout[oA:oW].reshape((N, m, m))
     kW = kout[oW:].reshape((N, n, P))
-    estimator_rhs(chihat, Ahat, chi0, A0, in_ptr, in_src, in_w, fparams[0], fparams[1], kchi, kA)
-    network_features(q, dq, dims[5], grid, inv_eta2, centers, active, fparams[5], S)
-    control_law(q, dq, chihat, kchi, W, S, active, fparams[2], K, fparams[3], fparams[4],
-                adapt, use_xhat2, tau, kW, e, r, y)
+    for i in range(N):
+        agent_estimator(i, chihat, Ahat, chi0, A0, in_ptr, in_src, in_w, fparams[0],
+                        fparams[1], kchi, kA)
+        agent_features(i, q, dq, kind, grid, inv_eta2, centers, active, fparams[5], S)
+        agent_control(i, q, dq, chihat, kchi, W, Wk, c, S, active, fparams[2], K, fparams[3],
+                      fparams[4], adapt, use_xhat2, tau, kW, e, r, y)
     dxhat[:] = kchi
+
+
+learner_rhs = njit(cache=True)(_learner_rhs)
 
 
 @njit(cache=True)
@@ -279,8 +288,8 @@ class ClosedLoop:
         xq, xdq, tauf = xs[sq], xs[sdq], tau.reshape(-1)
         kd = [k[sdq] for k in ks]
         # The plant call: one merged ABA (continuous joints need the angle -> (cos, sin) map).
-        accel = (plant.acceleration if plant.continuous
-                 else functools.partial(pin.aba, plant.merged, plant.merged_data))
+        accel = (functools.partial(pin.aba, plant.merged, plant.merged_data)
+                 if len(plant.groups) == 1 and not plant.continuous else plant.acceleration)
         comb_args = (x, dt, ks[0], ks[1], ks[2], ks[3])
 
         def stage_args(block: NDArray) -> list[tuple]:
@@ -288,6 +297,7 @@ class ClosedLoop:
                      in_src, in_w, grid, inv_eta2, centers, active, K, ks[s], tau, S, e, r, y,
                      dxhat) for s in range(4)]
 
+        kernel = learner_rhs
         a0 = a1 = a2 = a3 = None
         while step <= steps:
             local = step - block_start
@@ -301,7 +311,7 @@ class ClosedLoop:
             if grow and step % ALLOCATE_EVERY == 0:
                 allocate_centres(self._view(x, 0), self._view(x, 1), centers, active,
                                  net.inv_scale2, spacing2)
-            learner_rhs(*a0)
+            kernel(*a0)
             if step % record_every == 0:
                 t = step * dt
                 chi0 = chi_block[2 * local]
@@ -325,11 +335,11 @@ class ClosedLoop:
                 if step == steps:
                     break
             kd[0][:] = accel(xq, xdq, tauf)
-            learner_rhs(*a1)
+            kernel(*a1)
             kd[1][:] = accel(xq, xdq, tauf)
-            learner_rhs(*a2)
+            kernel(*a2)
             kd[2][:] = accel(xq, xdq, tauf)
-            learner_rhs(*a3)
+            kernel(*a3)
             kd[3][:] = accel(xq, xdq, tauf)
             rk4_combine(*comb_args)
             step += 1

@@ -92,3 +92,24 @@ def test_truncated_network_reproduces_dense_closed_loop():
     loop = ClosedLoop(scn.plant, scn.leader, scn.graph, sparse_net, scn.gains, scn.q0, scn.dq0)
     sparse = loop.run(20.0, 1e-3, 10)
     assert np.abs(dense.q - sparse.q).max() < 1e-7
+
+
+def test_grouped_merged_models_equal_per_agent_aba():
+    """With more joints than one merged model holds, the groups together still equal N
+    separate ABA calls, and the true H equals per-agent M qr'' + C qr' + g."""
+    from cdl_el.plant import MAX_MERGED_DOF, Plant
+
+    scn = paper()
+    robots = scn.robots * 8  # 40 arms, 80 joints
+    plant = Plant(robots)
+    assert len(plant.groups) == -(-80 // MAX_MERGED_DOF)
+    rng = np.random.default_rng(5)
+    q, dq, tau = (rng.normal(size=(40, 2)) for _ in range(3))
+    merged = plant.acceleration(q.ravel(), dq.ravel(), tau.ravel()).reshape(40, 2)
+    np.testing.assert_allclose(merged, plant.acceleration_per_agent(q, dq, tau), atol=1e-11)
+    H = plant.true_H(q[None], dq[None], dq[None], tau[None])[0]
+    for i in (0, 17, 39):
+        expected = (plant.mass_matrix(i, q[i]) @ tau[i] + plant.coriolis_matrix(i, q[i], dq[i])
+                    @ dq[i] + plant.gravity(i, q[i]))
+        np.testing.assert_allclose(H[i], expected, atol=1e-10)
+
