@@ -80,11 +80,21 @@ def settling_time(t: NDArray, err: NDArray, threshold: float) -> float | None:
     return float(t[above[-1] + 1])
 
 
+def _leader_states(leader, t: NDArray) -> NDArray:
+    """chi0 at the record times: exact, on the uniform grid without one expm per sample."""
+    if len(t) < 2:
+        return leader.state(t).reshape(len(t), -1)
+    h = t[1] - t[0]
+    if np.allclose(np.diff(t), h, rtol=0, atol=1e-9):
+        return leader.states_on_grid(float(t[0]), float(h), len(t))
+    return leader.state(t)
+
+
 def evaluate(scn: Scenario, res: SimulationResult, mode: str) -> Evaluation:
     """True H, tracking and learning figures for a finished (or partial) run."""
     cfg = scn.config
     leader, plant = scn.leader, scn.plant
-    chi = leader.state(res.t) if len(res.t) else np.zeros((0, 2 * scn.n))
+    chi = _leader_states(leader, res.t)
     q_ref, dq_ref, ddq_ref = leader.reference(chi)
     H_true = plant.true_H(res.q, res.dq, res.dqr, res.ddqr)
     traj = {
@@ -117,7 +127,7 @@ def evaluate(scn: Scenario, res: SimulationResult, mode: str) -> Evaluation:
     orbit: dict[str, NDArray] = {}
     if models:
         t_orbit = res.t[win] if win.any() else res.t
-        chi_o = leader.state(t_orbit)
+        chi_o = chi[win] if win.any() else chi
         qo, dqo, ddqo = leader.reference(chi_o)
         H_rnea = np.stack([plant.inverse_dynamics(i, qo, dqo, ddqo) for i in range(scn.N)], 1)
         H_hat = np.stack([m.evaluate(qo, dqo) for m in models], 1)
