@@ -9,6 +9,7 @@ turns into a clear message.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 
 
@@ -26,10 +27,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     print(f"zmq_url={bridge.zmq_url}", flush=True)
     print(f"web_url={bridge.web_url}", flush=True)
-    try:
+    with contextlib.suppress(KeyboardInterrupt):
         bridge.run()
-    except KeyboardInterrupt:
-        pass
     return 0
 
 

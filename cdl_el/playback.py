@@ -16,6 +16,7 @@ server's output is drained by a thread, so it never blocks on a full pipe.
 
 from __future__ import annotations
 
+import contextlib
 import io
 import json
 import os
@@ -62,10 +63,8 @@ class Recording:
 
 def _package_dirs(run_dir: Path, source: str) -> list[str]:
     dirs = [str(run_dir / "robots"), str(Path(source).parent)]
-    try:
+    with contextlib.suppress(CdlError):
         dirs.append(str(example_robot_data_share()))
-    except CdlError:
-        pass
     return dirs
 
 
