@@ -19,7 +19,7 @@ from typing import Any
 from . import __version__
 from .errors import CdlError, ConfigError
 
-VERBS = ("run", "robots")
+VERBS = ("run", "robots", "play")
 
 EXIT_OK, EXIT_INPUT, EXIT_DIVERGED, EXIT_INTERRUPTED = 0, 2, 3, 130
 
@@ -28,7 +28,8 @@ def _run_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="cdl-el",
         description="Composite distributed learning and synchronization of robot-arm networks.",
-        epilog="Verbs: run (default), robots (list the example-robot-data arms).",
+        epilog="Verbs: run (default), robots (list the example-robot-data arms), play RUN_DIR "
+               "(meshcat playback; 'cdl-el play --help').",
     )
     p.add_argument("config", nargs="?", default=None,
                    help="scenario TOML file or bundled scenario name (default: paper_2dof)")
@@ -50,6 +51,8 @@ def _run_parser() -> argparse.ArgumentParser:
     p.add_argument("--controller", choices=("adaptive", "pd"), default=None,
                    help="'pd': the PD-only baseline (What = 0, no adaptation)")
     p.add_argument("--no-figures", action="store_true", help="skip writing figures/")
+    p.add_argument("--view", action="store_true",
+                   help="stream the simulation live into a meshcat viewer (prints its URL)")
     p.add_argument("--quiet", action="store_true", help="no progress bar and no summary")
     p.add_argument("--debug", action="store_true", help="show tracebacks")
     p.add_argument("--version", action="version", version=f"cdl-el {__version__}")
@@ -219,10 +222,18 @@ def run(args: argparse.Namespace) -> int:
             bar.update(t - last[0])
             last[0] = t
 
-    with _StopFlag() as stop:
-        loop = scn.closed_loop(W0=W0, adapt=(mode == "adaptive"), centers0=centers0)
-        res = loop.run(duration, sim["dt"], scn.record_every, scn.window,
-                       sim["divergence_bound"], progress=progress, should_stop=stop)
+    monitor, server = None, None
+    if args.view:
+        monitor, server = _live_view(scn)
+    try:
+        with _StopFlag() as stop:
+            loop = scn.closed_loop(W0=W0, adapt=(mode == "adaptive"), centers0=centers0)
+            res = loop.run(duration, sim["dt"], scn.record_every, scn.window,
+                           sim["divergence_bound"], progress=progress, should_stop=stop,
+                           monitor=monitor)
+    finally:
+        if server is not None:
+            server.close()
     if bar is not None:
         bar.close()
     ev = evaluate(scn, res, mode)
@@ -236,6 +247,73 @@ def run(args: argparse.Namespace) -> int:
     if res.status == "interrupted":
         sys.stderr.write(f"cdl-el: {res.message}; partial results kept in {out}\n")
         return EXIT_INTERRUPTED
+    return EXIT_OK
+
+
+def _live_view(scn):
+    """Start a meshcat server and a scene that follows the simulation at about 25 frames
+    per simulated second."""
+    try:
+        import meshcat  # noqa: F401
+    except ImportError:
+        raise CdlError("--view needs meshcat; pip install 'cdl-el[viz]'") from None
+    from .playback import MeshcatServer, SceneBuilder, live_recording
+
+    server = MeshcatServer()
+    scene = SceneBuilder(server.visualizer(), live_recording(scn.robots, scn.q0))
+    print(f"meshcat: {server.web_url}", flush=True)
+    last = [-1.0]
+
+    def monitor(t: float, q, q_ref) -> None:
+        if t - last[0] >= 0.04:
+            scene.show_state(q, q_ref)
+            last[0] = t
+
+    return monitor, server
+
+
+def _agents_list(text: str | None) -> list[int] | None:
+    if text is None:
+        return None
+    try:
+        return [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise ConfigError("--agents", f"expects comma-separated agent numbers like 1,3, got "
+                                      f"'{text}'") from None
+
+
+def play_command(argv: list[str]) -> int:
+    """``cdl-el play RUN_DIR``: meshcat playback of a run, live or as one HTML file."""
+    p = argparse.ArgumentParser(prog="cdl-el play",
+                                description="Play a run back in the browser (meshcat).")
+    p.add_argument("run_dir", type=Path, help="a cdl-el run directory")
+    p.add_argument("--agents", help="comma-separated subset, e.g. 1,3 (default: all)")
+    p.add_argument("--speed", type=float, default=1.0, help="playback speed factor")
+    p.add_argument("--start", type=float, help="window start [s]")
+    p.add_argument("--end", type=float, help="window end [s]")
+    p.add_argument("--fps", type=float, default=20.0, help="animation frames per second")
+    p.add_argument("--html", type=Path, metavar="FILE",
+                   help="write a self-contained HTML file and exit")
+    p.add_argument("--port", type=int, help="web port of the live server (default: 7000 or "
+                                            "the next free one)")
+    p.add_argument("--debug", action="store_true")
+    args = p.parse_args(argv)
+    if not args.fps > 0 or not args.speed > 0:
+        raise ConfigError("--fps", "--fps and --speed must be > 0")
+    try:
+        import meshcat  # noqa: F401
+    except ImportError:
+        raise CdlError("cdl-el play needs meshcat; pip install 'cdl-el[viz]'") from None
+    from .playback import export_html, serve
+
+    agents = _agents_list(args.agents)
+    if args.html is not None:
+        info = export_html(args.run_dir, args.html, agents, args.start, args.end, args.fps,
+                           args.speed)
+        print(f"wrote {info['file']} ({info['bytes'] / 1e6:.1f} MB, {info['frames']} frames, "
+              f"{info['duration']:.1f} s, agents {info['agents']})")
+        return EXIT_OK
+    serve(args.run_dir, agents, args.start, args.end, args.fps, args.speed, args.port)
     return EXIT_OK
 
 
@@ -291,6 +369,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return run(args)
         if verb == "robots":
             return robots_command(argv)
+        if verb == "play":
+            return play_command(argv)
         raise AssertionError(verb)  # pragma: no cover
     except CdlError as exc:
         if debug:

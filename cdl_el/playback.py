@@ -117,6 +117,24 @@ def load_recording(run_dir: str | Path, agents: list[int] | None = None) -> Reco
     return Recording(run_dir, t, q, q_leader, arms, max(BASE_SPACING, 2.2 * reach))
 
 
+def live_recording(robots, q0: np.ndarray) -> Recording:
+    """A Recording without samples, for streaming a running simulation (``run --view``)."""
+    arms = []
+    for i, robot in enumerate(robots, start=1):
+        model = pin.buildModelFromXML(robot.urdf_text)
+        try:
+            geom = pin.buildGeomFromUrdfString(model, robot.urdf_text, pin.GeometryType.VISUAL,
+                                               package_dirs=robot.package_dirs)
+        except Exception as exc:
+            warnings.warn(f"agent {i}: meshes unavailable ({str(exc).splitlines()[0]}); "
+                          "drawing it without visuals", stacklevel=2)
+            geom = pin.GeometryModel()
+        arms.append(PlaybackArm(i, robot.name, model, geom))
+    empty = np.zeros((0, *q0.shape))
+    return Recording(Path("."), np.zeros(0), empty, np.zeros((0, q0.shape[1])), arms,
+                     max(BASE_SPACING, 2.2 * _reach(arms[0], q0[0])))
+
+
 def _reach(arm: PlaybackArm, q0: np.ndarray) -> float:
     data = arm.model.createData()
     pin.forwardKinematics(arm.model, data, pin.integrate(arm.model, pin.neutral(arm.model), q0))
@@ -148,6 +166,38 @@ def _label_png(text: str) -> bytes:
     return buf.getvalue()
 
 
+def _compact_meshes(root, viz, color) -> None:
+    """Resend mesh visuals as binary triangle meshes (float32 vertices, uint32 faces).
+
+    pinocchio's loader embeds COLLADA files as XML text, several MB per link, once per
+    arm and per ghost; binary triangles are 3-4x smaller. Meshes with a non-unit scale keep
+    pinocchio's form (it applies the scale in every transform).
+    """
+    import meshcat.geometry as mg
+
+    try:
+        import trimesh
+    except ImportError:  # pragma: no cover - trimesh comes with yourdfpy
+        return
+    for obj in viz.visual_model.geometryObjects:
+        path = getattr(obj, "meshPath", "")
+        if not path or not Path(path).is_file() or not np.allclose(obj.meshScale, 1.0):
+            continue
+        try:
+            mesh = trimesh.load(path, force="mesh")
+        except Exception:
+            continue
+        if len(mesh.faces) == 0:
+            continue
+        rgba = color if color is not None else list(map(float, obj.meshColor))
+        r, g, b = (int(255 * min(max(c, 0.0), 1.0)) for c in rgba[:3])
+        material = mg.MeshLambertMaterial(color=(r << 16) + (g << 8) + b, opacity=rgba[3],
+                                          transparent=rgba[3] < 1.0)
+        root[viz.getViewerNodeName(obj, pin.GeometryType.VISUAL)].set_object(
+            mg.TriangularMeshGeometry(np.asarray(mesh.vertices, dtype=np.float32),
+                                      np.asarray(mesh.faces, dtype=np.uint32)), material)
+
+
 class SceneBuilder:
     """Puts the arms, ghosts and labels of a recording into a meshcat visualizer."""
 
@@ -161,9 +211,11 @@ class SceneBuilder:
         for k, arm in enumerate(rec.arms):
             pair = []
             for prefix, color in (("agent", None), ("ghost", GHOST_COLOR)):
-                viz = MeshcatVisualizer(arm.model, arm.visual_model, arm.visual_model)
+                # No collision geometry: it would be embedded (hidden) a second time.
+                viz = MeshcatVisualizer(arm.model, pin.GeometryModel(), arm.visual_model)
                 viz.initViewer(viewer=root)
                 viz.loadViewerModel(rootNodeName=f"{prefix}_{arm.agent}", visual_color=color)
+                _compact_meshes(root, viz, color)
                 root[f"{prefix}_{arm.agent}"].set_transform(base_offset(rec, k))
                 pair.append(viz)
             self.viz.append((k, pair[0], pair[1]))
@@ -178,13 +230,17 @@ class SceneBuilder:
         # controls turn about the origin, where the row is centred.
         width = rec.spacing * len(rec.arms)
         vis["/Cameras/default/rotated/<object>"].set_property(
-            "position", [0.0, 0.2 * width, 0.6 * width])
+            "position", [0.0, 0.15 * width, 0.45 * width])
 
     def show(self, sample: int) -> None:
         """Pose every arm and ghost at record ``sample``."""
+        self.show_state(self.rec.q[sample], self.rec.q_leader[sample])
+
+    def show_state(self, q: np.ndarray, q_ref: np.ndarray) -> None:
+        """Pose every arm at q (N, n) and its ghost at the reference q_ref (n,)."""
         for (_, arm_viz, ghost_viz), arm in zip(self.viz, self.rec.arms, strict=True):
-            arm_viz.display(configuration(arm.model, self.rec.q[sample, arm.agent - 1]))
-            ghost_viz.display(configuration(arm.model, self.rec.q_leader[sample]))
+            arm_viz.display(configuration(arm.model, q[arm.agent - 1]))
+            ghost_viz.display(configuration(arm.model, q_ref))
 
     def animate(self, start: float, end: float, fps: float) -> float:
         """Keyframes at ``fps`` over [start, end]; returns the clip's duration [s]."""
@@ -240,7 +296,9 @@ class RecordingWindow:
 
         data = command.lower()
         path = [p for p in data["path"].split("/") if p]
-        packed = umsgpack.packb(data)
+        # Single-precision floats: keyframes dominate the file, and float32 (1e-7 relative,
+        # what WebGL computes in anyway) is ample for poses.
+        packed = umsgpack.packb(data, force_float_precision="single")
         node = find_node(self.tree, path)
         kind = data["type"]
         if kind == "set_object":

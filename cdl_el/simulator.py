@@ -223,6 +223,7 @@ class ClosedLoop:
         divergence_bound: float = 1e3,
         progress: Callable[[float], None] | None = None,
         should_stop: Callable[[], bool] | None = None,
+        monitor: Callable[[float, NDArray, NDArray], None] | None = None,
     ) -> SimulationResult:
         """Integrate for ``duration`` seconds; see :class:`SimulationResult`.
 
@@ -234,6 +235,7 @@ class ClosedLoop:
             divergence_bound: Largest admissible |q|, |q'| before the run is stopped.
             progress: Called with the simulated time at every record.
             should_stop: Polled at every record; True ends the run as "interrupted".
+            monitor: Called at every record with (t, q (N, n), q_ref (n,)), e.g. a live view.
         """
         N, n, P, m = self.N, self.n, self.P, self.m
         g, net, graph, plant = self.gains, self.network, self.graph, self.plant
@@ -329,6 +331,8 @@ class ClosedLoop:
                 k_rec += 1
                 if progress is not None:
                     progress(t)
+                if monitor is not None:
+                    monitor(t, self._view(x, 0), chi0[:n])
                 if should_stop is not None and should_stop():
                     status, message = "interrupted", f"interrupted at t = {t:.3f} s"
                     break

@@ -24,6 +24,17 @@ def load_run(run_dir: Path) -> dict:
             "metrics": json.loads((run_dir / "metrics.json").read_text())}
 
 
+def saved_model_torque(path: Path, q: np.ndarray, dq: np.ndarray) -> np.ndarray:
+    """Hhat(q, dq) of a learned/agent_<i>.npz by its documented formula, with NumPy only:
+    S_k = exp(-sum_d ((Z_d - centers_kd) / eta_kd)^2), Hhat = weights^T S, Z = (q, dq)."""
+    with np.load(path) as f:
+        centers, eta, W = f["centers"], f["eta"], f["weights"]
+        assert str(f["input"]) == "q,dq"
+    Z = np.c_[q, dq]
+    S = np.exp(-((((Z[:, None, :] - centers[None]) / eta) ** 2).sum(-1)))
+    return S @ W
+
+
 @pytest.fixture(scope="session")
 def paper_run(tmp_path_factory) -> dict:
     """The paper's full 300 s scenario, adaptive, from the bundled config."""

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 import pytest
+from conftest import saved_model_torque
 
 from cdl_el.cli import main
 from cdl_el.planar_arm import planar_chain_urdf
@@ -71,12 +72,7 @@ def learned_errors(run_dir: Path) -> list[dict]:
     for urdf in sorted((run_dir / "robots").glob("agent_*.urdf"),
                        key=lambda p: int(p.stem.split("_")[1])):
         i = int(urdf.stem.split("_")[1])
-        with np.load(run_dir / "learned" / f"agent_{i}.npz") as f:
-            centers, eta, W = f["centers"], f["eta"], f["weights"]
-            assert str(f["input"]) == "q,dq"
-        Z = np.c_[q, dq]
-        S = np.exp(-((((Z[:, None, :] - centers[None]) / eta) ** 2).sum(-1)))
-        H_hat = S @ W
+        H_hat = saved_model_torque(run_dir / "learned" / f"agent_{i}.npz", q, dq)
         model = pin.buildModelFromXML(urdf.read_text())
         data = model.createData()
         H = np.array([pin.rnea(model, data, pin.integrate(model, pin.neutral(model), q[k]),
@@ -85,7 +81,7 @@ def learned_errors(run_dir: Path) -> list[dict]:
             "per_joint": np.sqrt(((H_hat - H) ** 2).sum(0) / (H**2).sum(0)),
             "vector": float(np.sqrt(((H_hat - H) ** 2).sum() / (H**2).sum())),
             "torque_rms": np.sqrt((H**2).mean(0)),
-            "neurons": len(centers),
+            "neurons": np.load(run_dir / "learned" / f"agent_{i}.npz")["centers"].shape[0],
         })
     return out
 

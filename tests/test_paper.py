@@ -11,6 +11,7 @@ import json
 import numpy as np
 import pinocchio as pin
 import tomllib
+from conftest import saved_model_torque
 
 
 def tail_rms(run: dict) -> np.ndarray:
@@ -47,12 +48,7 @@ def test_learned_models_match_rnea_on_the_leader_orbit(paper_run):
     dq = np.c_[0.8 * np.cos(t), -0.8 * np.sin(t)]
     ddq = -q
     for i, urdf in enumerate(cfg["robots"]["urdf"], start=1):
-        with np.load(run_dir / "learned" / f"agent_{i}.npz") as f:
-            centers, eta, W = f["centers"], f["eta"], f["weights"]
-            assert str(f["input"]) == "q,dq"
-        Z = np.c_[q, dq]
-        S = np.exp(-((((Z[:, None, :] - centers[None]) / eta) ** 2).sum(-1)))
-        H_hat = S @ W
+        H_hat = saved_model_torque(run_dir / "learned" / f"agent_{i}.npz", q, dq)
         model = pin.buildModelFromUrdf(urdf)
         data = model.createData()
         H = np.array([pin.rnea(model, data, q[k], dq[k], ddq[k]) for k in range(len(t))])
