@@ -242,8 +242,9 @@ class SceneBuilder:
             arm_viz.display(configuration(arm.model, q[arm.agent - 1]))
             ghost_viz.display(configuration(arm.model, q_ref))
 
-    def animate(self, start: float, end: float, fps: float) -> float:
-        """Keyframes at ``fps`` over [start, end]; returns the clip's duration [s]."""
+    def animate(self, start: float, end: float, fps: float, rate: float | None = None) -> float:
+        """Keyframes at ``fps`` over [start, end], played at ``rate`` frames per second
+        (default ``fps``: real time); returns the clip's duration [s]."""
         from meshcat.animation import Animation
 
         t = self.rec.t
@@ -254,14 +255,14 @@ class SceneBuilder:
                                     f"records (the run spans {t[0]:g}..{t[-1]:g} s)")
         times = np.arange(t[lo], t[hi - 1] + 1e-9, 1.0 / fps)
         samples = np.unique(np.clip(np.searchsorted(t, times - 1e-9), lo, hi - 1))
-        anim = Animation(default_framerate=fps)
+        anim = Animation(default_framerate=fps if rate is None else rate)
         for frame, sample in enumerate(samples):
             with anim.at_frame(self.vis, frame) as f:
                 self._record_frame(f, sample)
         self.vis.set_animation(anim, play=False, repetitions=1)
         self.samples = samples
         self.anim_fps = fps
-        return (len(samples) - 1) / fps
+        return (len(samples) - 1) / (fps if rate is None else rate)
 
     def _record_frame(self, frame, sample: int) -> None:
         """Keyframe the world pose of every moving visual of every arm and ghost."""
@@ -428,7 +429,8 @@ def serve(run_dir: str | Path, agents: list[int] | None = None, start: float | N
         scene = SceneBuilder(vis, rec)
         t0 = rec.t[0] if start is None else start
         t1 = rec.t[-1] if end is None else end
-        duration = scene.animate(t0, t1, fps)
+        # The live viewer's time scale cannot be set from Python: play the frames faster.
+        duration = scene.animate(t0, t1, fps, rate=fps * speed)
         scene.show(int(scene.samples[0]))
         print(f"meshcat: {server.web_url}  ({len(scene.samples)} frames, {duration:.1f} s, "
               f"agents {[a.agent for a in rec.arms]}); Ctrl-C to stop", flush=True)
