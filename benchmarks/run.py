@@ -198,8 +198,9 @@ def table(rows: list[dict], ref_us: float | None) -> str:
                 acc.append(f"{label} {format(r[key], fmt)}")
         if "max_abs_q_diff_vs_dt1e-3" in r:
             acc = [a.replace("max dq", "max |q-q_ref|") for a in acc]
-        ratio = "-" if ref_us is None or r["name"] == "reference" else \
-            f"{ref_us / r['us_per_step']:.0f}x"
+        # A ratio only where the reference ran the same scenario (the paper's).
+        ratio = (f"{ref_us / r['us_per_step']:.0f}x"
+                 if ref_us is not None and r["name"].startswith("paper") else "-")
         lines.append(
             f"| {r['name']} | {r['agents']} x {r['dof']} | {r['duration']:g} | "
             f"{r['wall_s']:.2f} | {r['us_per_step']:.1f} | {ratio} | {r['peak_rss_mb']:.0f} | "

@@ -135,7 +135,7 @@ def gaussian_features(Z: ArrayLike, centers: ArrayLike, eta: ArrayLike) -> NDArr
     Z = np.atleast_2d(Z)
     out = np.empty((Z.shape[0], centers.shape[0]))
     # Chunk over samples to bound the (chunk, P, d) temporary.
-    chunk = max(1, int(2e7 // max(1, centers.size)))
+    chunk = max(1, int(2e6 // max(1, centers.size)))
     for lo in range(0, Z.shape[0], chunk):
         u = (Z[lo : lo + chunk, None, :] - centers[None]) / eta[None]
         out[lo : lo + chunk] = np.exp(-np.einsum("tpd,tpd->tp", u, u))
