@@ -8,7 +8,6 @@ The learner (estimator, rbf, controller, learned) never imports Pinocchio or the
 from .errors import (
     CdlError,
     ConfigError,
-    DivergenceError,
     GraphError,
     LeaderError,
     LearnedModelError,
@@ -21,7 +20,6 @@ __version__ = "0.1.0"
 __all__ = [
     "CdlError",
     "ConfigError",
-    "DivergenceError",
     "GraphError",
     "LeaderError",
     "LearnedModelError",

@@ -3,6 +3,8 @@
 Every error the toolkit raises on bad input derives from :class:`CdlError`. Each
 message is one line that names the offending key, file or value and says how to
 fix it; the CLI prints it without a traceback and exits with :attr:`CdlError.exit_code`.
+A diverging simulation is not an exception: the run stops, keeps what it computed and
+reports ``status = "diverged"`` (exit code 3).
 """
 
 from __future__ import annotations
@@ -46,18 +48,3 @@ class LearnedModelError(CdlError):
 class RunDirectoryError(CdlError):
     """A run directory is missing, incomplete or of an unknown format."""
 
-
-class DivergenceError(CdlError):
-    """The closed loop produced a non-finite or out-of-bound state.
-
-    Attributes:
-        time: Simulation time [s] at which divergence was detected.
-        agent: 1-based index of the first offending agent.
-    """
-
-    exit_code = 3
-
-    def __init__(self, time: float, agent: int, detail: str) -> None:
-        self.time = time
-        self.agent = agent
-        super().__init__(f"simulation diverged at t = {time:.3f} s, agent {agent}: {detail}")

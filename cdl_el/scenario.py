@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from .errors import ConfigError, LeaderError, RobotError
+from .errors import ConfigError
 from .graph import Graph, default_edges
 from .heterogeneity import scale_urdf
 from .leader import Leader, periodic_leader
@@ -244,4 +244,4 @@ def build(cfg: dict[str, Any]) -> Scenario:
                     record_every)
 
 
-__all__ = ["ConfigError", "LeaderError", "RobotError", "Scenario", "build"]
+__all__ = ["Scenario", "build"]

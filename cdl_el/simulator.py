@@ -15,7 +15,6 @@ window happen outside the kernels; the true H is evaluated after the run.
 from __future__ import annotations
 
 import functools
-import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -402,10 +401,3 @@ class ClosedLoop:
                 & (np.abs(q).max(1) <= bound) & (np.abs(dq).max(1) <= bound))
         return int(np.argmax(bad)) + 1 if bad.any() else 1
 
-
-def record_stride(dt: float, record_rate: float) -> int:
-    """Steps between records for a record rate [Hz]; must divide evenly."""
-    stride = 1.0 / (record_rate * dt)
-    if stride < 1 - 1e-9 or not math.isclose(stride, round(stride), rel_tol=1e-9):
-        raise ValueError(f"1 / (record_rate * dt) = {stride:g} must be a positive integer")
-    return int(round(stride))
