@@ -382,16 +382,7 @@ def _check_consistency(cfg: dict[str, Any]) -> None:
 
 def load(path: str | Path) -> dict[str, Any]:
     """Read and validate a TOML config file."""
-    path = Path(path)
-    if not path.is_file():
-        raise ConfigError("", f"config file '{path}' does not exist")
-    try:
-        raw = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError("", f"config file '{path}' is not valid TOML: {exc}") from None
-    except UnicodeDecodeError:
-        raise ConfigError("", f"config file '{path}' is not UTF-8 text") from None
-    return validate(raw, base_dir=path.parent)
+    return validate(read_raw(path), base_dir=Path(path).parent)
 
 
 def bundled_config_path(name: str = DEFAULT_SCENARIO) -> Path:
