@@ -131,8 +131,8 @@ def _apply_cli(raw: dict[str, Any], args: argparse.Namespace) -> None:
         edges = raw.get("graph", {}).get("edges")
         if edges is not None and (new_n > old_n or any(max(e[:2]) > new_n for e in edges)):
             raw["graph"]["edges"] = [list(e) for e in default_edges(new_n)]
-    if args.controller == "pd":
-        raw.setdefault("controller", {})["mode"] = "pd"
+    if args.controller is not None:
+        raw.setdefault("controller", {})["mode"] = args.controller
     if args.reuse is not None:
         if args.controller == "pd":
             raise ConfigError("--reuse", "cannot be combined with --controller pd")
@@ -192,6 +192,7 @@ def run(args: argparse.Namespace) -> int:
     mode = cfg["controller"]["mode"]
     W0 = None
     centers0 = None
+    reused_from = None
     if mode == "frozen":
         if args.reuse is None:
             raise ConfigError("controller.mode", "'frozen' needs --reuse RUN_DIR")
@@ -202,7 +203,7 @@ def run(args: argparse.Namespace) -> int:
         W0 = [m.weights for m in models]
         if scn.network.kind == "trajectory":
             centers0 = [m.centers for m in models]
-        cfg["controller"]["reused_from"] = str(Path(args.reuse).resolve())
+        reused_from = str(Path(args.reuse).resolve())
     out = args.out if args.out is not None else _default_out(cfg["scenario"]["name"])
     if out.exists():
         raise ConfigError("--out", f"'{out}' already exists; choose another directory")
@@ -237,6 +238,7 @@ def run(args: argparse.Namespace) -> int:
     if bar is not None:
         bar.close()
     ev = evaluate(scn, res, mode)
+    ev.metrics["reused_from"] = reused_from
     write_run(out, scn, ev, figures=not args.no_figures)
     if not args.quiet:
         print(summary_table(ev.metrics))
@@ -377,6 +379,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise
         sys.stderr.write(f"cdl-el: error: {exc}\n")
         return exc.exit_code
+    except OSError as exc:
+        if debug:
+            raise
+        sys.stderr.write(f"cdl-el: error: {exc.strerror or exc}: "
+                         f"{exc.filename or ''}; check the path and its permissions\n")
+        return EXIT_INPUT
     except KeyboardInterrupt:
         if debug:
             raise

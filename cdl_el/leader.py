@@ -114,6 +114,11 @@ class Leader:
         return chi[..., :n], d1[..., :n], d2[..., :n]
 
 
+def default_harmonics(n: int) -> NDArray:
+    """Harmonics 1, 1, 2, 2, 3, ...: joints in pairs, each pair a quarter period apart."""
+    return np.array([(j + 2) // 2 for j in range(n)], dtype=int)
+
+
 def periodic_leader(
     nominal: ArrayLike,
     amplitude: ArrayLike,
@@ -142,8 +147,7 @@ def periodic_leader(
     c = np.asarray(nominal, dtype=float)
     n = c.size
     a = np.broadcast_to(np.asarray(amplitude, dtype=float), (n,))
-    h = (np.array([(j + 2) // 2 for j in range(n)]) if harmonics is None
-         else np.asarray(harmonics))
+    h = default_harmonics(n) if harmonics is None else np.asarray(harmonics)
     ph = (np.array([0.0 if j % 2 == 0 else np.pi / 2 for j in range(n)]) if phase is None
           else np.broadcast_to(np.asarray(phase, dtype=float), (n,)))
     if h.shape != (n,) or np.any(h < 1) or np.any(h != np.round(h)):

@@ -10,8 +10,9 @@ units so that any tool with NumPy can evaluate it:
     S_k(Z) = exp(-sum_d ((Z_d - centers_kd) / eta_kd)^2),  Hhat(Z) = weights^T S(Z)
 
 plus metadata: ``format_version``, ``robot`` (URDF robot name), ``urdf``, ``dof``,
-``agent``, ``window`` ([t_a, t_b] of the average), ``network`` (``"lattice"``),
-``nodes``, ``lower``, ``upper``.
+``agent``, ``window`` ([t_a, t_b] of the average), ``network`` (``"lattice"`` with
+``nodes``, ``lower``, ``upper``; or ``"trajectory"`` with ``scale``, ``width``,
+``spacing``, ``cutoff``, ``max_neurons``).
 
 Learner side: this module never imports the plant.
 """
@@ -113,13 +114,23 @@ def load(path: str | Path) -> LearnedModel:
     if centers.ndim != 2 or weights.ndim != 2 or centers.shape[0] != weights.shape[0]:
         raise LearnedModelError(f"learned model '{path}': centers {centers.shape} and weights "
                                 f"{weights.shape} must be (P, d) and (P, n)")
+    eta = data["eta"].astype(float)
+    try:
+        np.broadcast_shapes(eta.shape, centers.shape)
+    except ValueError:
+        raise LearnedModelError(f"learned model '{path}': field 'eta' of shape {eta.shape} does "
+                                f"not broadcast to centers {centers.shape}") from None
+    if not (np.all(np.isfinite(weights)) and np.all(np.isfinite(centers))
+            and np.all(np.isfinite(eta)) and np.all(eta > 0)):
+        raise LearnedModelError(f"learned model '{path}': centers, eta or weights hold "
+                                "non-finite values (or eta <= 0)")
     if centers.shape[1] != 2 * weights.shape[1]:
         raise LearnedModelError(f"learned model '{path}': input dimension {centers.shape[1]} "
                                 f"is not 2 x dof = {2 * weights.shape[1]}")
     known = {"centers", "eta", "weights", "input", "format_version", "robot", "urdf", "dof",
              "agent", "window", "network"}
     return LearnedModel(
-        centers=centers, eta=data["eta"].astype(float), weights=weights,
+        centers=centers, eta=eta, weights=weights,
         robot=str(data.get("robot", "")), urdf=str(data.get("urdf", "")),
         agent=int(data.get("agent", 0)),
         window=tuple(np.asarray(data.get("window", (0.0, 0.0)), dtype=float).tolist()),
@@ -134,6 +145,9 @@ def check_compatible(model: LearnedModel, network: LatticeRBF | TrajectoryRBF, d
     if model.dof != dof:
         raise LearnedModelError(f"{source}: field 'dof' is {model.dof} but the run's robots "
                                 f"have {dof} joints")
+    if model.robot and robot and model.robot != robot:
+        raise LearnedModelError(f"{source}: field 'robot' is '{model.robot}' but this agent "
+                                f"is '{robot}'; reuse a run of the same robots")
     if model.network != network.kind:
         raise LearnedModelError(f"{source}: field 'network' is '{model.network}' but the run "
                                 f"uses a '{network.kind}' network; set network.type to match")
@@ -148,9 +162,6 @@ def check_compatible(model: LearnedModel, network: LatticeRBF | TrajectoryRBF, d
         if not np.allclose(np.broadcast_to(model.eta, (network.dim,)), network.eta):
             raise LearnedModelError(f"{source}: field 'eta' differs from the run's widths "
                                     "(network.width x network.scale)")
-        if model.robot and robot and model.robot != robot:
-            raise LearnedModelError(f"{source}: field 'robot' is '{model.robot}' but this "
-                                    f"agent is '{robot}'; reuse a run of the same robots")
         return
     if model.num_neurons != network.num_neurons or model.centers.shape[1] != network.dim:
         raise LearnedModelError(
@@ -162,6 +173,3 @@ def check_compatible(model: LearnedModel, network: LatticeRBF | TrajectoryRBF, d
     if not np.allclose(np.broadcast_to(model.eta, model.centers.shape),
                        np.broadcast_to(network.eta, model.centers.shape)):
         raise LearnedModelError(f"{source}: field 'eta' differs from network.eta of the run")
-    if model.robot and robot and model.robot != robot:
-        raise LearnedModelError(f"{source}: field 'robot' is '{model.robot}' but this agent "
-                                f"is '{robot}'; reuse a run of the same robots")

@@ -34,7 +34,7 @@ import pinocchio as pin
 from .errors import CdlError, RunDirectoryError
 from .robots import example_robot_data_share
 
-#: Spacing of the agents' bases along +y [m] (scaled by the arm's reach).
+#: Spacing of the agents' bases along x [m] (at least; scaled by the arm's reach).
 BASE_SPACING = 1.2
 GHOST_COLOR = [0.55, 0.55, 0.6, 0.35]
 
@@ -367,7 +367,7 @@ def export_html(run_dir: str | Path, out: str | Path, agents: list[int] | None =
     tmp = out.with_name(out.name + ".partial")
     tmp.write_text(html)
     tmp.replace(out)
-    return {"file": str(out), "frames": len(scene.samples), "duration": duration,
+    return {"file": str(out), "frames": len(scene.samples), "duration": duration / speed,
             "agents": [a.agent for a in rec.arms], "bytes": out.stat().st_size}
 
 

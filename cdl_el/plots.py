@@ -88,7 +88,7 @@ def write_figures(folder: Path, ev: Evaluation) -> list[Path]:
     # Fig. 6: learned Hhat (saved Wbar, on the leader's orbit) vs the true H (RNEA).
     if ev.orbit:
         to, Hh, Ht = ev.orbit["t"], ev.orbit["H_hat"], ev.orbit["H_rnea"]
-        last = to >= to[-1] - 4 * np.pi
+        last = to >= to[-1] - ev.metrics["summary"]["tail_duration"]
         fig, axes = plt.subplots(N, n, figsize=(5.5 * n, 1.9 * N + 0.6), sharex=True,
                                  squeeze=False)
         for i in range(N):

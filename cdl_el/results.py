@@ -83,7 +83,7 @@ def settling_time(t: NDArray, err: NDArray, threshold: float) -> float | None:
 def _leader_states(leader, t: NDArray) -> NDArray:
     """chi0 at the record times: exact, on the uniform grid without one expm per sample."""
     if len(t) < 2:
-        return leader.state(t).reshape(len(t), -1)
+        return leader.state(t).reshape(len(t), leader.A0.shape[0])
     h = t[1] - t[0]
     if np.allclose(np.diff(t), h, rtol=0, atol=1e-9):
         return leader.states_on_grid(float(t[0]), float(h), len(t))

@@ -306,17 +306,3 @@ def load_robot(name: str, *, lock_values: dict[str, float] | None = None) -> Rob
     """An arm of example-robot-data by name (``cdl-el robots`` lists them)."""
     return load_urdf(robot_urdf_path(name), lock_values=lock_values)
 
-
-def visual_model(robot: Robot) -> pin.GeometryModel | None:
-    """The robot's visual geometry, or None (with a warning) when meshes are missing."""
-    import warnings
-
-    try:
-        full = pin.buildModelFromXML(robot.urdf_text)
-        geom = pin.buildGeomFromUrdfString(full, robot.urdf_text, pin.GeometryType.VISUAL,
-                                           package_dirs=robot.package_dirs)
-    except Exception as exc:
-        warnings.warn(f"visuals of '{robot.name}' unavailable ({str(exc).splitlines()[0]}); "
-                      "showing no meshes", stacklevel=2)
-        return None
-    return geom

@@ -15,7 +15,7 @@ import numpy as np
 from .errors import ConfigError
 from .graph import Graph, default_edges
 from .heterogeneity import scale_urdf
-from .leader import Leader, periodic_leader
+from .leader import Leader, default_harmonics, periodic_leader
 from .plant import Plant
 from .rbf import LatticeRBF, TrajectoryRBF
 from .robots import ROBOTS, Robot, load_urdf, load_urdf_text, robot_urdf_path
@@ -149,11 +149,11 @@ def _leader(cfg: dict[str, Any], robot: Robot, ready: tuple[float, ...] | None,
     nominal = (robot.nominal(ready) if lc["nominal"] == "ready"
                else _per_joint("leader.nominal", lc["nominal"], n))
     amplitude = _per_joint("leader.amplitude", lc["amplitude"], n)
-    harmonics = (None if lc["harmonics"] is None
-                 else _per_joint("leader.harmonics", lc["harmonics"], n))
     if lc["harmonics"] is None:
-        harmonics = np.array([(j + 2) // 2 for j in range(n)], dtype=float)
+        harmonics = default_harmonics(n).astype(float)
         amplitude = amplitude / harmonics  # the same velocity amplitude on every joint
+    else:
+        harmonics = _per_joint("leader.harmonics", lc["harmonics"], n)
     phase = None if lc["phase"] is None else _per_joint("leader.phase", lc["phase"], n)
     lo, hi = robot.angle_limits()
     room = np.minimum(nominal - lo, hi - nominal)
@@ -165,8 +165,7 @@ def _leader(cfg: dict[str, Any], robot: Robot, ready: tuple[float, ...] | None,
     amplitude = np.minimum(amplitude, 0.8 * room)  # stay inside the joint limits
     A0, chi0 = periodic_leader(nominal, amplitude, lc["frequency"], harmonics, phase)
     lc["nominal"], lc["amplitude"] = nominal.tolist(), amplitude.tolist()
-    lc["harmonics"] = [int(h) for h in (harmonics if harmonics is not None
-                                        else [(j + 2) // 2 for j in range(n)])]
+    lc["harmonics"] = [int(h) for h in harmonics]
     return Leader(A0, chi0)
 
 

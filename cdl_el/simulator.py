@@ -387,7 +387,8 @@ class ClosedLoop:
         rec["r"][k] = r
         rec["H_nn"][k] = y
         rec["dqr"][k] = v - lam * e
-        rec["ddqr"][k] = dv - lam * (dq - v)
+        # qr'' = d/dt(v) - lambda e', with e' = q' - d/dt xhat_i1 in both variants.
+        rec["ddqr"][k] = dv - lam * (dq - dxhat[:, :n])
         rec["xhat1"][k] = chihat[:, :n]
         with np.errstate(over="ignore"):  # huge but finite weights just before divergence
             rec["W_norm"][k] = np.sqrt((self._view(x, 4) ** 2).sum(axis=2))

@@ -121,3 +121,41 @@ def test_existing_out_is_refused(tmp_path):
     (out / "keep.txt").write_text("x")
     assert main(["--duration", "1", "--out", str(out), "--quiet"]) == 2
     assert (out / "keep.txt").read_text() == "x"
+
+
+def test_divergence_at_the_first_record_keeps_a_run(tmp_path, capsys):
+    """Even a state out of bounds at t = 0 gives exit 3 and a (tiny) run directory."""
+    out = tmp_path / "run"
+    assert main(["--duration", "1", "--set", "simulation.divergence_bound=0.1", "--out",
+                 str(out), "--quiet", "--no-figures"]) == 3
+    assert "diverged at t = 0.000 s" in capsys.readouterr().err
+    assert json.loads((out / "metrics.json").read_text())["status"] == "diverged"
+
+
+def test_reuse_run_config_reloads_and_records_its_source(tmp_path):
+    """The resolved config of a --reuse run loads again; metrics name the reused run."""
+    from cdl_el import config
+
+    first, second = tmp_path / "a", tmp_path / "b"
+    assert main(["--duration", "1", "--out", str(first), "--quiet", "--no-figures"]) == 0
+    assert main(["--duration", "1", "--reuse", str(first), "--out", str(second), "--quiet",
+                 "--no-figures"]) == 0
+    assert config.load(second / "config.toml")["controller"]["mode"] == "frozen"
+    metrics = json.loads((second / "metrics.json").read_text())
+    assert metrics["reused_from"] == str(first.resolve())
+
+
+def test_controller_option_overrides_the_config(tmp_path):
+    """--controller adaptive wins over controller.mode = "pd" in the config."""
+    out = tmp_path / "run"
+    assert main(["--duration", "1", "--set", 'controller.mode="pd"', "--controller",
+                 "adaptive", "--out", str(out), "--quiet", "--no-figures"]) == 0
+    assert json.loads((out / "metrics.json").read_text())["mode"] == "adaptive"
+
+
+def test_unwritable_output_is_one_line(tmp_path, capsys):
+    """An --out that cannot be created is a one-line error with exit code 2."""
+    assert main(["--duration", "0.5", "--out", "/proc/cdl-el-test/run", "--quiet",
+                 "--no-figures"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("cdl-el: error:") and "/proc" in err[0]

@@ -10,8 +10,9 @@ import json
 
 import numpy as np
 import pinocchio as pin
-import tomllib
 from conftest import saved_model_torque
+
+from cdl_el.config import tomllib
 
 
 def tail_rms(run: dict) -> np.ndarray:

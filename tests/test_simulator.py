@@ -49,9 +49,11 @@ def test_true_H_equals_rnea_when_tracking_exactly():
                                                                        ddq[:, i]), atol=1e-10)
 
 
-def test_record_layout_and_reference_derivatives():
-    """Records at 100 Hz; recorded qr' and qr'' are consistent (finite differences)."""
-    scn = paper(4.0)
+@pytest.mark.parametrize("variant", ["estimator_derivative", "xhat2"])
+def test_record_layout_and_reference_derivatives(variant):
+    """Records at 100 Hz; recorded qr' and qr'' are consistent (finite differences), for
+    both reference-velocity variants."""
+    scn = paper(4.0, controller__reference_velocity=variant)
     res = scn.closed_loop().run(4.0, 1e-3, 10)
     assert res.t.shape == (401,) and res.q.shape == (401, 5, 2)
     assert res.status == "completed"
