@@ -336,6 +336,8 @@ def summary_table(metrics: dict[str, Any]) -> str:
     for a in metrics["agents"]:
         h = a.get("learned_H_relative_rms")
         hs = "  ".join(f"{100 * x:5.2f}%" for x in h) if h else "-"
+        if a.get("active_neurons") is not None:
+            hs += f"   ({a['active_neurons']} neurons, {a['network_memory_bytes'] / 1024:.0f} KiB)"
         lines.append(
             f"{a['agent']:>5}  {_fmt(a['estimator_settling_time'], '.2f'):>15}  "
             f"{_fmt(a['tracking_error_max_after_transient']):>16}  "
