@@ -22,6 +22,10 @@ from numpy.typing import NDArray
 from .errors import RobotError
 from .robots import Robot
 
+#: ABA in the WORLD convention is about 20 % faster here than the default (same result to
+#: round-off); older Pinocchio without conventions uses its only variant.
+_CONVENTION = (pin.Convention.WORLD,) if hasattr(pin, "Convention") else ()
+
 #: Largest number of joints in one merged model (bounds Pinocchio Data's O(nv^3) memory).
 MAX_MERGED_DOF = 64
 
@@ -71,6 +75,7 @@ class Plant:
         # Continuous joints: the controller's coordinate is the angle; Pinocchio wants
         # (cos, sin). integrate(neutral, theta) maps one to the other for every joint type.
         self.continuous = any(g[2].nq != g[2].nv for g in self.groups)
+        self._single = len(self.groups) == 1 and not self.continuous
         self._neutrals = [pin.neutral(m) for m in self.models]
 
     def _config(self, agent: int, theta: NDArray) -> NDArray:
@@ -81,14 +86,14 @@ class Plant:
     def acceleration(self, q: NDArray, dq: NDArray, tau: NDArray) -> NDArray:
         """q'' of all agents, flat (N n,), from flat q, q', tau: one ABA call per merged
         group (a single call when N n <= MAX_MERGED_DOF)."""
-        if len(self.groups) == 1 and not self.continuous:
-            return pin.aba(self.merged, self.merged_data, q, dq, tau)
+        if self._single:
+            return pin.aba(self.merged, self.merged_data, q, dq, tau, *_CONVENTION)
         out = np.empty(self.N * self.n)
         for lo, hi, model, data, neutral in self.groups:
             qg = q[lo:hi]
             if model.nq != model.nv:
                 qg = pin.integrate(model, neutral, qg)
-            out[lo:hi] = pin.aba(model, data, qg, dq[lo:hi], tau[lo:hi])
+            out[lo:hi] = pin.aba(model, data, qg, dq[lo:hi], tau[lo:hi], *_CONVENTION)
         return out
 
     def acceleration_per_agent(self, q: NDArray, dq: NDArray, tau: NDArray) -> NDArray:

@@ -14,13 +14,11 @@ window happen outside the kernels; the true H is evaluated after the run.
 
 from __future__ import annotations
 
-import functools
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
-import pinocchio as pin
 from numba import njit
 from numpy.typing import NDArray
 
@@ -289,8 +287,7 @@ class ClosedLoop:
         xq, xdq, tauf = xs[sq], xs[sdq], tau.reshape(-1)
         kd = [k[sdq] for k in ks]
         # The plant call: one merged ABA (continuous joints need the angle -> (cos, sin) map).
-        accel = (functools.partial(pin.aba, plant.merged, plant.merged_data)
-                 if len(plant.groups) == 1 and not plant.continuous else plant.acceleration)
+        accel = plant.acceleration
         comb_args = (x, dt, ks[0], ks[1], ks[2], ks[3])
 
         def stage_args(block: NDArray) -> list[tuple]:
