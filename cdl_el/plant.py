@@ -42,6 +42,11 @@ def _prefixed(model: pin.Model, prefix: str) -> pin.Model:
     return model
 
 
+def _symmetric(M: NDArray) -> NDArray:
+    """The full mass matrix from CRBA's output, which fills only the upper triangle."""
+    return np.triu(M) + np.triu(M, 1).T
+
+
 class Plant:
     """N arms with the same number of joints n.
 
@@ -105,8 +110,8 @@ class Plant:
 
     def mass_matrix(self, agent: int, q: NDArray) -> NDArray:
         """M_i(q) (n, n), symmetrised (CRBA fills only the upper triangle); agent is 0-based."""
-        M = pin.crba(self.models[agent], self.datas[agent], self._config(agent, q))
-        return np.triu(M) + np.triu(M, 1).T
+        return _symmetric(pin.crba(self.models[agent], self.datas[agent],
+                                   self._config(agent, q)))
 
     def coriolis_matrix(self, agent: int, q: NDArray, dq: NDArray) -> NDArray:
         """C_i(q, q') with M' - 2C skew-symmetric."""
@@ -131,8 +136,7 @@ class Plant:
             row = out[t].reshape(-1)
             for lo, hi, m, d, neutral in self.groups:
                 qg = qt[lo:hi] if m.nq == m.nv else pin.integrate(m, neutral, qt[lo:hi])
-                M = pin.crba(m, d, qg)
-                M = np.triu(M) + np.triu(M, 1).T
+                M = _symmetric(pin.crba(m, d, qg))
                 C = pin.computeCoriolisMatrix(m, d, qg, dqt[lo:hi])
                 g = pin.computeGeneralizedGravity(m, d, qg)
                 row[lo:hi] = M @ ddqr_t[lo:hi] + C @ dqr_t[lo:hi] + g

@@ -68,6 +68,18 @@ def _package_dirs(run_dir: Path, source: str) -> list[str]:
     return dirs
 
 
+def _visual_geometry(agent: int, model: pin.Model, urdf_text: str,
+                     package_dirs: list[str]) -> pin.GeometryModel:
+    """The arm's visual geometry; missing meshes warn and leave the arm without visuals."""
+    try:
+        return pin.buildGeomFromUrdfString(model, urdf_text, pin.GeometryType.VISUAL,
+                                           package_dirs=package_dirs)
+    except Exception as exc:
+        warnings.warn(f"agent {agent}: meshes unavailable ({str(exc).splitlines()[0]}); "
+                      "drawing it without visuals", stacklevel=2)
+        return pin.GeometryModel()
+
+
 def load_recording(run_dir: str | Path, agents: list[int] | None = None) -> Recording:
     """Read trajectory.npz and robots/ of a run; raises RunDirectoryError with one line."""
     run_dir = Path(run_dir)
@@ -104,14 +116,7 @@ def load_recording(run_dir: str | Path, agents: list[int] | None = None) -> Reco
         except Exception as exc:
             raise RunDirectoryError(f"robots/agent_{i}.urdf of '{run_dir}' does not load: "
                                     f"{str(exc).splitlines()[0]}") from None
-        try:
-            geom = pin.buildGeomFromUrdfString(model, text, pin.GeometryType.VISUAL,
-                                               package_dirs=_package_dirs(run_dir,
-                                                                          entry["source"]))
-        except Exception as exc:
-            warnings.warn(f"agent {i}: meshes unavailable ({str(exc).splitlines()[0]}); drawing "
-                          "it without visuals", stacklevel=2)
-            geom = pin.GeometryModel()
+        geom = _visual_geometry(i, model, text, _package_dirs(run_dir, entry["source"]))
         arms.append(PlaybackArm(i, entry.get("robot", f"agent_{i}"), model, geom))
     reach = _reach(arms[0], q[0, chosen[0] - 1]) if arms else 1.0
     return Recording(run_dir, t, q, q_leader, arms, max(BASE_SPACING, 2.2 * reach))
@@ -122,13 +127,7 @@ def live_recording(robots, q0: np.ndarray) -> Recording:
     arms = []
     for i, robot in enumerate(robots, start=1):
         model = pin.buildModelFromXML(robot.urdf_text)
-        try:
-            geom = pin.buildGeomFromUrdfString(model, robot.urdf_text, pin.GeometryType.VISUAL,
-                                               package_dirs=robot.package_dirs)
-        except Exception as exc:
-            warnings.warn(f"agent {i}: meshes unavailable ({str(exc).splitlines()[0]}); "
-                          "drawing it without visuals", stacklevel=2)
-            geom = pin.GeometryModel()
+        geom = _visual_geometry(i, model, robot.urdf_text, robot.package_dirs)
         arms.append(PlaybackArm(i, robot.name, model, geom))
     empty = np.zeros((0, *q0.shape))
     return Recording(Path("."), np.zeros(0), empty, np.zeros((0, q0.shape[1])), arms,
