@@ -67,63 +67,62 @@ def control_law(
                       adapt, use_xhat2, tau, dW, e, r, y)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def agent_control(i, q, dq, chihat, dchihat, W, Wk, c, S, active, lam, K, Gamma, sigma, adapt,
                   use_xhat2, tau, dW, e, r, y):
     """:func:`control_law` for agent i alone (it reads and writes row i only)."""
     n = q.shape[1]
     P = active[i]
-    p4 = P - P % 4
     for j in range(n):
         v = chihat[i, n + j] if use_xhat2 else dchihat[i, j]
         e[i, j] = q[i, j] - chihat[i, j]
         r[i, j] = dq[i, j] - (v - lam * e[i, j])
     for j in range(n):
         rj = r[i, j]
-        gr = -Gamma * rj
-        gs = -Gamma * sigma
-        # Four partial sums break the add-latency chain of the dot product while keeping
-        # strict IEEE arithmetic (no fastmath): the same bits on every machine.
-        a0 = a1 = a2 = a3 = 0.0
-        for p in range(0, p4, 4):
-            w0 = W[i, j, p] + c * Wk[i, j, p]
-            w1 = W[i, j, p + 1] + c * Wk[i, j, p + 1]
-            w2 = W[i, j, p + 2] + c * Wk[i, j, p + 2]
-            w3 = W[i, j, p + 3] + c * Wk[i, j, p + 3]
-            a0 += w0 * S[i, p]
-            a1 += w1 * S[i, p + 1]
-            a2 += w2 * S[i, p + 2]
-            a3 += w3 * S[i, p + 3]
-            if adapt:
-                dW[i, j, p] = gr * S[i, p] + gs * w0
-                dW[i, j, p + 1] = gr * S[i, p + 1] + gs * w1
-                dW[i, j, p + 2] = gr * S[i, p + 2] + gs * w2
-                dW[i, j, p + 3] = gr * S[i, p + 3] + gs * w3
-        for p in range(p4, P):
-            w0 = W[i, j, p] + c * Wk[i, j, p]
-            a0 += w0 * S[i, p]
-            if adapt:
-                dW[i, j, p] = gr * S[i, p] + gs * w0
-        if not adapt:
-            for p in range(P):
-                dW[i, j, p] = 0.0
-        acc = (a0 + a1) + (a2 + a3)
+        if adapt:
+            acc = _dot_and_rate(W[i, j], Wk[i, j], c, S[i], P, -Gamma * rj, -Gamma * sigma,
+                                dW[i, j])
+        else:
+            acc = _dot(W[i, j], Wk[i, j], c, S[i], P)
+            dW[i, j, :] = 0.0
         y[i, j] = acc
         tau[i, j] = acc - K[j] * rj
+
+
+# The two loops below are where a run spends most of its arithmetic. Reassociating the sum
+# lets LLVM keep it in SIMD registers (about 2x here): the bits then depend on the CPU's
+# vector width, but not on anything else, so a rerun on the same machine is identical.
+@njit(cache=True, inline="always")
+def _dot_and_rate(w, wk, c, s, P, gr, gs, dw):
+    """sum_p (w + c wk)_p s_p, and dw = gr s + gs (w + c wk), over the first P entries."""
+    acc = 0.0
+    for p in range(P):
+        wp = w[p] + c * wk[p]
+        acc += wp * s[p]
+        dw[p] = gr * s[p] + gs * wp
+    return acc
+
+
+@njit(cache=True, inline="always")
+def _dot(w, wk, c, s, P):
+    acc = 0.0
+    for p in range(P):
+        acc += (w[p] + c * wk[p]) * s[p]
+    return acc
 
 
 @njit(cache=True)
 def network_features(q, dq, kind, grid, inv_eta2, centers, active, cutoff2, S):
     """S(Z_i) for every agent: the full lattice (kind 0) or trajectory centres (kind 1)."""
+    z = np.empty(2 * q.shape[1])
     for i in range(q.shape[0]):
-        agent_features(i, q, dq, kind, grid, inv_eta2, centers, active, cutoff2, S)
+        agent_features(i, q, dq, kind, grid, inv_eta2, centers, active, cutoff2, S, z)
 
 
-@njit(cache=True)
-def agent_features(i, q, dq, kind, grid, inv_eta2, centers, active, cutoff2, S):
-    """:func:`network_features` for agent i alone."""
+@njit(cache=True, inline="always")
+def agent_features(i, q, dq, kind, grid, inv_eta2, centers, active, cutoff2, S, z):
+    """:func:`network_features` for agent i alone; z is a (2n,) scratch buffer."""
     n = q.shape[1]
-    z = np.empty(2 * n)
     for j in range(n):
         z[j] = q[i, j]
         z[n + j] = dq[i, j]

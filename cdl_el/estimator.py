@@ -41,7 +41,7 @@ def estimator_rhs(
                         dchihat, dAhat)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def agent_estimator(i, chihat, Ahat, chi0, A0, in_ptr, in_src, in_weight, beta1, beta2,
                     dchihat, dAhat):
     """:func:`estimator_rhs` for agent i alone: reads its neighbours, writes row i only."""

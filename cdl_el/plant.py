@@ -88,6 +88,17 @@ class Plant:
             return theta
         return pin.integrate(self.models[agent], self._neutrals[agent], theta)
 
+    def single_call(self) -> tuple | None:
+        """``(f, model, data, extra)`` with ``f(model, data, q, dq, tau, *extra)`` = q'' of
+        every agent, when one merged model holds them all (no continuous joints); else None.
+
+        The simulator's hot loop calls ``f`` directly: each Python-level indirection costs
+        about as much as the ABA of one small arm.
+        """
+        if not self._single:
+            return None
+        return pin.aba, self.merged, self.merged_data, _CONVENTION
+
     def acceleration(self, q: NDArray, dq: NDArray, tau: NDArray) -> NDArray:
         """q'' of all agents, flat (N n,), from flat q, q', tau: one ABA call per merged
         group (a single call when N n <= MAX_MERGED_DOF)."""

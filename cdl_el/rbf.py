@@ -27,7 +27,7 @@ from .errors import ConfigError
 MAX_NEURONS = 2**22
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def lattice_features(z: NDArray, grid: NDArray, inv_eta2: NDArray, out: NDArray) -> None:
     """Write S(z) of a full lattice into ``out`` (nodes ** dim,), by the factorised product.
 
@@ -142,14 +142,14 @@ def gaussian_features(Z: ArrayLike, centers: ArrayLike, eta: ArrayLike) -> NDArr
     return out[0] if single else out
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def trajectory_features(z, centers, active, inv_eta2, cutoff2, out):
     """S_k(z) for the first ``active`` centres, truncated: 0 where the exponent > cutoff2.
 
     Truncation changes every feature by less than exp(-cutoff2). The distance sum stops
     early once it passes the cutoff, so far centres cost a few flops.
     """
-    dim = z.size
+    dim = centers.shape[1]
     for p in range(active):
         acc = 0.0
         for d in range(dim):
@@ -161,13 +161,13 @@ def trajectory_features(z, centers, active, inv_eta2, cutoff2, out):
 
 
 @njit(cache=True)
-def allocate_centres(q, dq, centers, active, inv_scale2, spacing2):
+def allocate_centres(q, dq, centers, active, inv_scale2, spacing2, z):
     """Add z_i = (q_i, dq_i) as a new centre of agent i when no centre of i lies within
     ``spacing`` (in scaled units). Newest centres are searched first: the orbit returns
-    to where it was, so a near centre is usually found after a few comparisons."""
+    to where it was, so a near centre is usually found after a few comparisons.
+    ``z`` is a (2n,) scratch buffer."""
     N, n = q.shape
     pmax = centers.shape[1]
-    z = np.empty(2 * n)
     for i in range(N):
         for j in range(n):
             z[j] = q[i, j]

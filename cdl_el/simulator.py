@@ -19,7 +19,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
-from numba import njit
+from numba import carray, njit, types
+from numba.extending import intrinsic
 from numpy.typing import NDArray
 
 from .controller import agent_control, agent_features
@@ -85,64 +86,312 @@ class SimulationResult:
     extra: dict = field(default_factory=dict)
 
 
-def _learner_rhs(
-    x, kprev, c, xs, dims, fparams, chi_block, rowref, stage, A0, in_ptr, in_src, in_w, grid,
-    inv_eta2, centers, active, K, kout, tau, S, e, r, y, dxhat,
-):
+# --- the workspace -------------------------------------------------------------------------
+# Every array the hot loop touches lives in one float64 buffer F or one int64 buffer I, at
+# offsets stored in I. A compiled call then unboxes three arrays instead of twenty-five:
+# numba's argument dispatch costs about 0.1 us per array, as much as the arithmetic of a
+# whole stage of the paper's network. The field ids are compile-time constants in the kernel.
+_FLOAT_FIELDS = (
+    "x", "k0", "k1", "k2", "k3", "xs", "tau", "S", "e", "r", "y", "dxhat", "d2xhat", "z",
+    "par", "K", "A0", "chi", "grid", "inv_eta2", "inv_scale2", "centers", "in_w", "W_sum",
+    "rec_q", "rec_dq", "rec_tau", "rec_e", "rec_r", "rec_H_nn", "rec_dqr", "rec_ddqr",
+    "rec_xhat1", "rec_W_norm", "rec_chi_error", "rec_A_error",
+)
+_INT_FIELDS = ("in_ptr", "in_src", "active")
+(F_X, F_K0, F_K1, F_K2, F_K3, F_XS, F_TAU, F_S, F_E, F_R, F_Y, F_DX, F_D2X, F_Z, F_PAR, F_K, F_A0,
+ F_CHI, F_GRID, F_IETA, F_ISCALE, F_CENT, F_INW, F_WSUM, F_RQ, F_RDQ, F_RTAU, F_RE, F_RR, F_RH,
+ F_RDQR, F_RDDQR, F_RXH, F_RWN, F_RCHI, F_RA) = range(len(_FLOAT_FIELDS))
+J_PTR, J_SRC, J_ACT = range(len(_INT_FIELDS))
+# Integer scalars at the head of I; the kernel itself advances K_REC and N_WIN.
+(I_N, I_n, I_P, I_ADAPT, I_XHAT2, I_KIND, I_REC_EVERY, I_GROW, I_BLOCK, I_K_REC, I_N_WIN,
+ I_N_REC, I_PMAX, I_NODES, I_EDGES) = range(15)
+# Then the offsets of the float fields (one more: the end of the last field), and of the
+# int fields, which follow in I.
+I_FOFF = 16
+I_IOFF = I_FOFF + len(_FLOAT_FIELDS) + 1
+I_HEAD = I_IOFF + len(_INT_FIELDS) + 1
+# Float scalars of the "par" field.
+(P_H, P_BETA1, P_BETA2, P_LAM, P_GAMMA, P_SIGMA, P_CUTOFF2, P_WIN_LO, P_WIN_HI, P_BOUND,
+ P_SPACING2) = range(11)
+N_PAR = 11
+#: Codes returned by a stage-0 call.
+STEPPED, RECORDED, DIVERGED = 0, 1, 2
+
+
+@intrinsic
+def _address_to_pointer(typingctx, address):
+    """(int address) -> float64*, so that :func:`numba.carray` can wrap a block of F."""
+    sig = types.CPointer(types.float64)(types.intp)
+
+    def codegen(context, builder, signature, args):
+        return builder.inttoptr(args[0], context.get_value_type(signature.return_type))
+
+    return sig, codegen
+
+
+@intrinsic
+def _address_to_int_pointer(typingctx, address):
+    sig = types.CPointer(types.int64)(types.intp)
+
+    def codegen(context, builder, signature, args):
+        return builder.inttoptr(args[0], context.get_value_type(signature.return_type))
+
+    return sig, codegen
+
+
+# Views of F and I for the kernels. numba.carray views carry no reference count: a slice or
+# reshape of F would cost an atomic incref/decref pair (and a reshape a C call) each, and a
+# stage creates dozens of views. They are valid while F and I are, i.e. within one call.
+@njit(cache=True)
+def _at(F, offset, shape):
+    """F[offset : offset + prod(shape)] as a C-ordered array of ``shape``."""
+    return carray(_address_to_pointer(F.ctypes.data + 8 * offset), shape)
+
+
+@njit(cache=True)
+def _f(F, I, field):
+    """Field ``field`` of F, flat (its extent ends at the next field's offset)."""
+    o = I[I_FOFF + field]
+    return _at(F, o, (I[I_FOFF + field + 1] - o,))
+
+
+@njit(cache=True)
+def _i(I, field):
+    o = I[I_IOFF + field]
+    return carray(_address_to_int_pointer(I.ctypes.data + 8 * o), (I[I_IOFF + field + 1] - o,))
+
+
+@njit(cache=True, fastmath={"reassoc"})
+def _rhs(F, I, stage, step, kprev, kout):
     """One RK4 stage without the plant: xs = x + c kprev, then kout = f(xs) except q''.
 
-    The leader's state at this stage is ``chi_block[rowref[0] + (0, 1, 1, 2)[stage]]``
-    (exact states on the half-step grid, precomputed per block).
-    ``dims`` = (N, n, P, adapt, use_xhat2, network kind);
-    ``fparams`` = (beta1, beta2, lam, Gamma, sigma, cutoff^2).
-    Writes tau (N, n) for the plant call and e, r, y = W^T S for recording. Agents are
-    independent within a stage (layer 1 reads the neighbours' stage state, never their
-    derivatives): each agent's work is one self-contained call.
+    ``kprev`` and ``kout`` are field ids (k0..k3). The leader's state at this stage is row
+    ``2 (step - block) + (0, 1, 1, 2)[stage]`` of the exact states on the half-step grid
+    (``chi``, refilled per block). Writes tau (N, n) for the plant call and e, r, y = W^T S
+    for recording. Agents are independent within a stage (layer 1 reads the neighbours'
+    stage state, never their derivatives).
     """
-    N, n, P = dims[0], dims[1], dims[2]
-    chi0 = chi_block[rowref[0] + (stage + 1) // 2]
-    adapt = dims[3] != 0
-    use_xhat2 = dims[4] != 0
-    kind = dims[5]
+    N, n, P = I[I_N], I[I_n], I[I_P]
     m = 2 * n
+    par = _f(F, I, F_PAR)
+    h = par[P_H]
+    c = 0.0 if stage == 0 else (h if stage == 3 else 0.5 * h)
     oq, odq, och = 0, N * n, 2 * N * n
     oA = och + N * m
     oW = oA + N * m * m
+    ox, oxs = I[I_FOFF + F_X], I[I_FOFF + F_XS]
+    okp, oko = I[I_FOFF + kprev], I[I_FOFF + kout]
+    x, xs, kp, ko = _f(F, I, F_X), _f(F, I, F_XS), _f(F, I, kprev), _f(F, I, kout)
     # The stage state xs = x + c kprev, except for the weights (most of the state): the
     # control law reads them as W + c Wk directly.
     if c != 0.0:
         for k in range(oW):
-            xs[k] = x[k] + c * kprev[k]
+            xs[k] = x[k] + c * kp[k]
     else:
-        xs[:oW] = x[:oW]
-    q = xs[oq:odq].reshape((N, n))
-    dq = xs[odq:och].reshape((N, n))
-    chihat = xs[och:oA].reshape((N, m))
-    Ahat = xs[oA:oW].reshape((N, m, m))
-    W = x[oW:].reshape((N, n, P))
-    Wk = kprev[oW:].reshape((N, n, P))
-    kout[oq:odq] = xs[odq:och]
-    kchi = kout[och:oA].reshape((N, m))
-    kA = kout[oA:oW].reshape((N, m, m))
-    kW = kout[oW:].reshape((N, n, P))
+        for k in range(oW):
+            xs[k] = x[k]
+    for k in range(N * n):
+        ko[k] = xs[odq + k]
+    q = _at(F, oxs, (N, n))
+    dq = _at(F, oxs + odq, (N, n))
+    chihat = _at(F, oxs + och, (N, m))
+    Ahat = _at(F, oxs + oA, (N, m, m))
+    W = _at(F, ox + oW, (N, n, P))
+    Wk = _at(F, okp + oW, (N, n, P))
+    kchi = _at(F, oko + och, (N, m))
+    kA = _at(F, oko + oA, (N, m, m))
+    kW = _at(F, oko + oW, (N, n, P))
+    row = 2 * (step - I[I_BLOCK]) + (stage + 1) // 2
+    chi0 = _at(F, I[I_FOFF + F_CHI] + row * m, (m,))
+    A0 = _at(F, I[I_FOFF + F_A0], (m, m))
+    grid = _at(F, I[I_FOFF + F_GRID], (m, I[I_NODES]))
+    inv_eta2 = _f(F, I, F_IETA)
+    centers = _at(F, I[I_FOFF + F_CENT], (N, I[I_PMAX], m))
+    active = _i(I, J_ACT)
+    in_ptr, in_src, in_w = _i(I, J_PTR), _i(I, J_SRC), _f(F, I, F_INW)
+    K = _f(F, I, F_K)
+    z = _f(F, I, F_Z)
+    S = _at(F, I[I_FOFF + F_S], (N, P))
+    tau = _at(F, I[I_FOFF + F_TAU], (N, n))
+    e = _at(F, I[I_FOFF + F_E], (N, n))
+    r = _at(F, I[I_FOFF + F_R], (N, n))
+    y = _at(F, I[I_FOFF + F_Y], (N, n))
+    kind = I[I_KIND]
+    adapt = I[I_ADAPT] != 0
+    use_xhat2 = I[I_XHAT2] != 0
+    beta1, beta2, cutoff2 = par[P_BETA1], par[P_BETA2], par[P_CUTOFF2]
+    lam, Gamma, sigma = par[P_LAM], par[P_GAMMA], par[P_SIGMA]
     for i in range(N):
-        agent_estimator(i, chihat, Ahat, chi0, A0, in_ptr, in_src, in_w, fparams[0],
-                        fparams[1], kchi, kA)
-        agent_features(i, q, dq, kind, grid, inv_eta2, centers, active, fparams[5], S)
-        agent_control(i, q, dq, chihat, kchi, W, Wk, c, S, active, fparams[2], K, fparams[3],
-                      fparams[4], adapt, use_xhat2, tau, kW, e, r, y)
-    dxhat[:] = kchi
-
-
-learner_rhs = njit(cache=True)(_learner_rhs)
+        agent_estimator(i, chihat, Ahat, chi0, A0, in_ptr, in_src, in_w, beta1, beta2, kchi,
+                        kA)
+        agent_features(i, q, dq, kind, grid, inv_eta2, centers, active, cutoff2, S, z)
+        agent_control(i, q, dq, chihat, kchi, W, Wk, c, S, active, lam, K, Gamma, sigma,
+                      adapt, use_xhat2, tau, kW, e, r, y)
+    dxhat = _f(F, I, F_DX)
+    for k in range(N * m):
+        dxhat[k] = ko[och + k]
 
 
 @njit(cache=True)
-def rk4_combine(x, h, k1, k2, k3, k4):
-    """x <- x + h/6 (k1 + 2 k2 + 2 k3 + k4)."""
-    w = h / 6.0
-    for i in range(x.size):
-        x[i] += w * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
+def _record(F, I, step) -> bool:
+    """Record the signals at x (stage 0 just ran there); False if the state diverged.
+
+    Also adds What to the learning window's running sum when t = step h lies in it.
+    """
+    N, n, P = I[I_N], I[I_n], I[I_P]
+    m = 2 * n
+    par = _f(F, I, F_PAR)
+    x = _f(F, I, F_X)
+    ox = I[I_FOFF + F_X]
+    oA = 2 * N * n + N * m
+    oW = oA + N * m * m
+    bound = par[P_BOUND]
+    for k in range(x.size):
+        if not np.isfinite(x[k]):
+            return False
+    for k in range(2 * N * n):
+        if abs(x[k]) > bound:
+            return False
+    kr = I[I_K_REC]
+    dq = _at(F, ox + N * n, (N, n))
+    chihat = _at(F, ox + 2 * N * n, (N, m))
+    Ahat = _at(F, ox + oA, (N, m, m))
+    W = _at(F, ox + oW, (N, n, P))
+    dxhat = _at(F, I[I_FOFF + F_DX], (N, m))
+    d2xhat = _at(F, I[I_FOFF + F_D2X], (N, m))
+    e = _at(F, I[I_FOFF + F_E], (N, n))
+    row = 2 * (step - I[I_BLOCK])
+    chi0 = _at(F, I[I_FOFF + F_CHI] + row * m, (m,))
+    A0 = _at(F, I[I_FOFF + F_A0], (m, m))
+    lam = par[P_LAM]
+    if I[I_XHAT2] == 0:
+        dchi0 = _f(F, I, F_Z)[:m]
+        for a in range(m):
+            s = 0.0
+            for b in range(m):
+                s += A0[a, b] * chi0[b]
+            dchi0[a] = s
+        kA = _at(F, I[I_FOFF + F_K0] + oA, (N, m, m))
+        estimator_second_derivative(chihat, Ahat, dxhat, kA, dchi0, _i(I, J_PTR),
+                                    _i(I, J_SRC), _f(F, I, F_INW), par[P_BETA1], d2xhat)
+    size = N * n
+    lo = kr * size
+    for field, src in ((F_RQ, F_X), (F_RTAU, F_TAU), (F_RE, F_E), (F_RR, F_R), (F_RH, F_Y)):
+        dst, s_ = _f(F, I, field), _f(F, I, src)
+        for k in range(size):
+            dst[lo + k] = s_[k]
+    rdq = _f(F, I, F_RDQ)
+    for k in range(size):
+        rdq[lo + k] = x[size + k]
+    rdqr = _at(F, I[I_FOFF + F_RDQR] + lo, (N, n))
+    rddqr = _at(F, I[I_FOFF + F_RDDQR] + lo, (N, n))
+    rxh = _at(F, I[I_FOFF + F_RXH] + lo, (N, n))
+    rwn = _at(F, I[I_FOFF + F_RWN] + lo, (N, n))
+    rchi = _at(F, I[I_FOFF + F_RCHI] + kr * N, (N,))
+    rA = _at(F, I[I_FOFF + F_RA] + kr * N, (N,))
+    for i in range(N):
+        for j in range(n):
+            if I[I_XHAT2] != 0:
+                v, dv = chihat[i, n + j], dxhat[i, n + j]
+            else:
+                v, dv = dxhat[i, j], d2xhat[i, j]
+            rdqr[i, j] = v - lam * e[i, j]
+            # qr'' = d/dt(v) - lambda e', with e' = q' - d/dt xhat_i1 in both variants.
+            rddqr[i, j] = dv - lam * (dq[i, j] - dxhat[i, j])
+            rxh[i, j] = chihat[i, j]
+            s = 0.0
+            for p in range(P):
+                s += W[i, j, p] * W[i, j, p]
+            rwn[i, j] = np.sqrt(s)
+        s = 0.0
+        for a in range(m):
+            s += (chihat[i, a] - chi0[a]) ** 2
+        rchi[i] = np.sqrt(s)
+        s = 0.0
+        for a in range(m):
+            for b in range(m):
+                s += (Ahat[i, a, b] - A0[a, b]) ** 2
+        rA[i] = np.sqrt(s)
+    t = step * par[P_H]
+    if par[P_WIN_LO] - 1e-9 <= t <= par[P_WIN_HI] + 1e-9:
+        W_sum = _f(F, I, F_WSUM)
+        for k in range(W_sum.size):
+            W_sum[k] += x[oW + k]
+        I[I_N_WIN] += 1
+    I[I_K_REC] = kr + 1
+    return True
+
+
+@njit(cache=True)
+def stage_kernel(F, I, acc, stage, step) -> int:
+    """Everything one RK4 stage needs besides the plant, for every agent.
+
+    ``acc`` is the plant's q'' at the previous stage (stage 0: at the previous step's last
+    stage), which completes that stage's derivative. Stage 0 also finishes the previous
+    step (x <- x + h/6 (k0 + 2 k1 + 2 k2 + k3)), allocates centres of a trajectory network,
+    and records every ``record_every`` steps. Returns RECORDED, DIVERGED or STEPPED.
+    """
+    N, n = I[I_N], I[I_n]
+    lo = N * n
+    if stage == 0:
+        if step > 0:
+            k3 = _f(F, I, F_K3)
+            for k in range(lo):
+                k3[lo + k] = acc[k]
+            x = _f(F, I, F_X)
+            k0, k1, k2 = _f(F, I, F_K0), _f(F, I, F_K1), _f(F, I, F_K2)
+            w = _f(F, I, F_PAR)[P_H] / 6.0
+            for k in range(x.size):
+                x[k] += w * (k0[k] + 2.0 * k1[k] + 2.0 * k2[k] + k3[k])
+        if I[I_GROW] != 0 and step % ALLOCATE_EVERY == 0:
+            ox, m = I[I_FOFF + F_X], 2 * n
+            allocate_centres(_at(F, ox, (N, n)), _at(F, ox + lo, (N, n)),
+                             _at(F, I[I_FOFF + F_CENT], (N, I[I_PMAX], m)), _i(I, J_ACT),
+                             _f(F, I, F_ISCALE), _f(F, I, F_PAR)[P_SPACING2], _f(F, I, F_Z))
+        _rhs(F, I, 0, step, F_K3, F_K0)
+        if step % I[I_REC_EVERY] == 0 and I[I_K_REC] < I[I_N_REC]:
+            return RECORDED if _record(F, I, step) else DIVERGED
+        return STEPPED
+    kprev = _f(F, I, F_K0 + stage - 1)
+    for k in range(lo):
+        kprev[lo + k] = acc[k]
+    _rhs(F, I, stage, step, F_K0 + stage - 1, F_K0 + stage)
+    return STEPPED
+
+
+def _workspace(floats: dict, ints: dict) -> tuple[NDArray, NDArray, dict, dict]:
+    """Pack the fields into (F, I) and return flat views of each.
+
+    A field's value is its initial content (an array), its size (zeros), or (size, fill).
+    """
+    assert tuple(floats) == _FLOAT_FIELDS and tuple(ints) == _INT_FIELDS
+
+    def sizes(fields):
+        out = []
+        for v in fields.values():
+            if isinstance(v, tuple):
+                out.append(int(v[0]))
+            elif np.ndim(v) == 0:
+                out.append(int(v))
+            else:
+                out.append(int(np.size(v)))
+        return np.concatenate([[0], np.cumsum(out)]).astype(np.int64)
+
+    foff, ioff = sizes(floats), sizes(ints)
+    F = np.zeros(foff[-1])
+    I = np.zeros(I_HEAD + ioff[-1], dtype=np.int64)
+    I[I_FOFF : I_FOFF + foff.size] = foff
+    I[I_IOFF : I_IOFF + ioff.size] = ioff + I_HEAD
+    fv = {k: F[foff[j] : foff[j + 1]] for j, k in enumerate(floats)}
+    iv = {k: I[I_HEAD + ioff[j] : I_HEAD + ioff[j + 1]] for j, k in enumerate(ints)}
+    for k, v in floats.items():
+        if isinstance(v, tuple):
+            fv[k][:] = v[1]
+        elif np.ndim(v) > 0:
+            fv[k][:] = np.asarray(v, dtype=float).ravel()
+    for k, v in ints.items():
+        iv[k][:] = np.asarray(v).ravel()
+    return F, I, fv, iv
 
 
 class ClosedLoop:
@@ -235,163 +484,124 @@ class ClosedLoop:
             monitor: Called at every record with (t, q (N, n), q_ref (n,)), e.g. a live view.
         """
         N, n, P, m = self.N, self.n, self.P, self.m
-        g, net, graph, plant = self.gains, self.network, self.graph, self.plant
+        g, net, graph = self.gains, self.network, self.graph
         steps = int(round(duration / dt))
         if window is None:
             window = (duration * 2.0 / 3.0, duration)
         n_rec = steps // record_every + 1
-        rec = {
-            name: np.full((n_rec, N, n), np.nan)
-            for name in ("q", "dq", "tau", "e", "r", "H_nn", "dqr", "ddqr", "xhat1", "W_norm")
-        }
-        chi_err = np.full((n_rec, N), np.nan)
-        A_err = np.full((n_rec, N), np.nan)
-        t_rec = np.arange(n_rec) * (record_every * dt)
-
-        x = self.x0.copy()
-        xs = np.empty_like(x)
-        ks = [np.zeros_like(x) for _ in range(4)]
-        tau = np.zeros((N, n))
-        S = np.zeros((N, P))
-        e, r, y = (np.zeros((N, n)) for _ in range(3))
-        dxhat = np.zeros((N, m))
-        d2xhat = np.zeros((N, m))
         kind = 0 if net.kind == "lattice" else 1
-        dims = np.array([N, n, P, int(self.adapt), int(g.use_xhat2), kind], dtype=np.int64)
-        cutoff2 = net.cutoff**2 if kind else 0.0
-        fparams = np.array([g.beta1, g.beta2, g.lam, g.Gamma, g.sigma, cutoff2])
-        centers, active = self.centers, self.active
-        grow = kind == 1 and net.allocate and self.adapt
         if kind == 0:
-            grid, inv_eta2 = net.grid, net.inv_eta2
+            grid, spacing2, inv_scale2 = net.grid, 0.0, np.ones(m)
         else:
-            grid, inv_eta2 = np.zeros((2 * n, 1)), net.inv_eta2
-            spacing2 = net.spacing**2
-        K = np.ascontiguousarray(np.broadcast_to(np.asarray(g.K, dtype=float), (n,)))
-        A0 = np.ascontiguousarray(self.leader.A0)
-        in_ptr, in_src, in_w = graph.in_ptr, graph.in_src, graph.in_weight
-        sq = slice(self.offsets[0], self.offsets[1])
-        sdq = slice(self.offsets[1], self.offsets[2])
-        W_view = self._view(x, 4)
-        W_sum = np.zeros((N, n, P))
-        n_window = 0
-        coeffs = (0.0, 0.5 * dt, 0.5 * dt, dt)
+            grid, spacing2, inv_scale2 = np.zeros((m, 1)), net.spacing**2, net.inv_scale2
+        par = np.zeros(N_PAR)
+        par[[P_H, P_BETA1, P_BETA2, P_LAM, P_GAMMA, P_SIGMA, P_CUTOFF2, P_WIN_LO, P_WIN_HI,
+             P_BOUND, P_SPACING2]] = (
+            dt, g.beta1, g.beta2, g.lam, g.Gamma, g.sigma, net.cutoff**2 if kind else 0.0,
+            window[0], window[1], divergence_bound, spacing2)
+        X = self.x0.size
+        rec = n_rec * N * n
+        nan = np.nan
+        floats = {
+            "x": self.x0, "k0": X, "k1": X, "k2": X, "k3": X, "xs": self.offsets[4],
+            "tau": N * n, "S": N * P, "e": N * n, "r": N * n, "y": N * n, "dxhat": N * m,
+            "d2xhat": N * m, "z": m, "par": par,
+            "K": np.broadcast_to(np.asarray(g.K, dtype=float), (n,)),
+            "A0": self.leader.A0, "chi": (2 * LEADER_BLOCK + 1) * m, "grid": grid,
+            "inv_eta2": net.inv_eta2, "inv_scale2": inv_scale2, "centers": self.centers,
+            "in_w": graph.in_weight, "W_sum": N * n * P,
+            **{f"rec_{k}": (rec, nan) for k in ("q", "dq", "tau", "e", "r", "H_nn", "dqr",
+                                                 "ddqr", "xhat1", "W_norm")},
+            "rec_chi_error": (n_rec * N, nan), "rec_A_error": (n_rec * N, nan),
+        }
+        ints = {"in_ptr": graph.in_ptr, "in_src": graph.in_src, "active": self.active}
+        F, I, fv, iv = _workspace(floats, ints)
+        I[[I_N, I_n, I_P, I_ADAPT, I_XHAT2, I_KIND, I_REC_EVERY, I_GROW, I_N_REC, I_PMAX,
+           I_NODES, I_EDGES]] = (
+            N, n, P, int(self.adapt), int(g.use_xhat2), kind, record_every,
+            int(kind == 1 and net.allocate and self.adapt), n_rec, self.centers.shape[1],
+            grid.shape[1], graph.in_src.size)
+
+        x = fv["x"]
+        chi = fv["chi"].reshape(-1, m)
+        # The plant sees the stage state xs (q, q' are its first blocks) and the stage's tau.
+        xq, xdq, tau = fv["xs"][: N * n], fv["xs"][N * n : 2 * N * n], fv["tau"]
         status, message = "completed", ""
-        k_rec = 0
+        plant = self.plant
+        # The plant call: one merged ABA when one model holds every arm (no continuous
+        # joints), else per merged group.
+        single = plant.single_call()
+        if single is not None:
+            aba, model, data, conv = single
+        accel = plant.acceleration
+        kernel = stage_kernel
+        acc = np.zeros(N * n)
+        block_start, block_rows = 0, 0
         started = time.perf_counter()
         step = 0
-        chi_block = np.empty((0, m))
-        block_start = 0
-
-        rowref = np.zeros(1, dtype=np.int64)
-        xq, xdq, tauf = xs[sq], xs[sdq], tau.reshape(-1)
-        kd = [k[sdq] for k in ks]
-        # The plant call: one merged ABA (continuous joints need the angle -> (cos, sin) map).
-        accel = plant.acceleration
-        comb_args = (x, dt, ks[0], ks[1], ks[2], ks[3])
-
-        def stage_args(block: NDArray) -> list[tuple]:
-            return [(x, ks[s - 1], coeffs[s], xs, dims, fparams, block, rowref, s, A0, in_ptr,
-                     in_src, in_w, grid, inv_eta2, centers, active, K, ks[s], tau, S, e, r, y,
-                     dxhat) for s in range(4)]
-
-        kernel = learner_rhs
-        a0 = a1 = a2 = a3 = None
-        while step <= steps:
-            local = step - block_start
-            if local * 2 + 2 >= len(chi_block):
+        for step in range(steps + 1):
+            if 2 * (step - block_start) + 2 >= block_rows:
                 block_start = step
-                local = 0
-                count = 2 * min(LEADER_BLOCK, steps - step + 1) + 1
-                chi_block = self.leader.states_on_grid(step * dt, 0.5 * dt, count)
-                a0, a1, a2, a3 = stage_args(chi_block)
-            rowref[0] = 2 * local
-            if grow and step % ALLOCATE_EVERY == 0:
-                allocate_centres(self._view(x, 0), self._view(x, 1), centers, active,
-                                 net.inv_scale2, spacing2)
-            kernel(*a0)
-            if step % record_every == 0:
+                block_rows = 2 * min(LEADER_BLOCK, steps - step + 1) + 1
+                chi[:block_rows] = self.leader.states_on_grid(step * dt, 0.5 * dt, block_rows)
+                I[I_BLOCK] = step
+            code = kernel(F, I, acc, 0, step)
+            if code != STEPPED:
                 t = step * dt
-                chi0 = chi_block[2 * local]
-                if not self._record(k_rec, x, rec, chi_err, A_err, chi0, e, r, y, tau, dxhat,
-                                    d2xhat, ks[0], divergence_bound):
+                if code == DIVERGED:
                     bad = self._first_bad_agent(x, divergence_bound)
                     status = "diverged"
                     message = (f"simulation diverged at t = {t:.3f} s, agent {bad}: state "
                                f"non-finite or beyond divergence_bound = {divergence_bound:g}; "
                                "lower the gains (controller.K, Gamma) or simulation.dt")
                     break
-                if window[0] - 1e-9 <= t <= window[1] + 1e-9:
-                    W_sum += W_view
-                    n_window += 1
-                k_rec += 1
                 if progress is not None:
                     progress(t)
                 if monitor is not None:
-                    monitor(t, self._view(x, 0), chi0[:n])
+                    monitor(t, self._view(x, 0), chi[2 * (step - block_start), :n])
                 if should_stop is not None and should_stop():
                     status, message = "interrupted", f"interrupted at t = {t:.3f} s"
                     break
-                if step == steps:
-                    break
-            kd[0][:] = accel(xq, xdq, tauf)
-            kernel(*a1)
-            kd[1][:] = accel(xq, xdq, tauf)
-            kernel(*a2)
-            kd[2][:] = accel(xq, xdq, tauf)
-            kernel(*a3)
-            kd[3][:] = accel(xq, xdq, tauf)
-            rk4_combine(*comb_args)
-            step += 1
+            if step == steps:
+                break
+            if single is not None:
+                acc = aba(model, data, xq, xdq, tau, *conv)
+                kernel(F, I, acc, 1, step)
+                acc = aba(model, data, xq, xdq, tau, *conv)
+                kernel(F, I, acc, 2, step)
+                acc = aba(model, data, xq, xdq, tau, *conv)
+                kernel(F, I, acc, 3, step)
+                acc = aba(model, data, xq, xdq, tau, *conv)
+            else:
+                acc = accel(xq, xdq, tau)
+                kernel(F, I, acc, 1, step)
+                acc = accel(xq, xdq, tau)
+                kernel(F, I, acc, 2, step)
+                acc = accel(xq, xdq, tau)
+                kernel(F, I, acc, 3, step)
+                acc = accel(xq, xdq, tau)
 
         wall = time.perf_counter() - started
-        rec = {k: v[:k_rec] for k, v in rec.items()}
+        k_rec, n_window = int(I[I_K_REC]), int(I[I_N_WIN])
+        shape = (n_rec, N, n)
+        recs = {k: fv[f"rec_{k}"].reshape(shape)[:k_rec].copy()
+                for k in ("q", "dq", "tau", "e", "r", "H_nn", "dqr", "ddqr", "xhat1",
+                          "W_norm")}
+        W_view = self._view(x, 4)
+        W_sum = fv["W_sum"].reshape(N, n, P)
+        active = iv["active"]
+        centers = fv["centers"].reshape(self.centers.shape)
         return SimulationResult(
-            t=t_rec[:k_rec], q=rec["q"], dq=rec["dq"], tau=rec["tau"], e=rec["e"], r=rec["r"],
-            H_nn=rec["H_nn"], dqr=rec["dqr"], ddqr=rec["ddqr"], xhat1=rec["xhat1"],
-            chi_error=chi_err[:k_rec], A_error=A_err[:k_rec], W_norm=rec["W_norm"],
+            t=np.arange(k_rec) * (record_every * dt), **recs,
+            chi_error=fv["rec_chi_error"].reshape(n_rec, N)[:k_rec].copy(),
+            A_error=fv["rec_A_error"].reshape(n_rec, N)[:k_rec].copy(),
             W_final=W_view.transpose(0, 2, 1).copy(),
             W_bar=(W_sum / n_window).transpose(0, 2, 1).copy() if n_window else None,
             window=(float(window[0]), float(window[1])), window_samples=n_window,
-            status=status, message=message, wall_time=wall, steps=min(step, steps),
+            status=status, message=message, wall_time=wall, steps=step,
             extra={"centers": [centers[i, : active[i]].copy() for i in range(N)]
                    if kind else None, "active": active.copy()},
         )
-
-    def _record(self, k, x, rec, chi_err, A_err, chi0, e, r, y, tau, dxhat, d2xhat, k0,
-                bound) -> bool:
-        n = self.n
-        q, dq = self._view(x, 0), self._view(x, 1)
-        if not (np.all(np.isfinite(x)) and np.abs(q).max() <= bound
-                and np.abs(dq).max() <= bound):
-            return False
-        chihat, Ahat = self._view(x, 2), self._view(x, 3)
-        lam = self.gains.lam
-        if self.gains.use_xhat2:
-            v = chihat[:, n:]
-            dv = dxhat[:, n:]
-        else:
-            estimator_second_derivative(
-                chihat, Ahat, dxhat, self._view(k0, 3), self.leader.A0 @ chi0,
-                self.graph.in_ptr, self.graph.in_src, self.graph.in_weight,
-                self.gains.beta1, d2xhat)
-            v = dxhat[:, :n]
-            dv = d2xhat[:, :n]
-        rec["q"][k] = q
-        rec["dq"][k] = dq
-        rec["tau"][k] = tau
-        rec["e"][k] = e
-        rec["r"][k] = r
-        rec["H_nn"][k] = y
-        rec["dqr"][k] = v - lam * e
-        # qr'' = d/dt(v) - lambda e', with e' = q' - d/dt xhat_i1 in both variants.
-        rec["ddqr"][k] = dv - lam * (dq - dxhat[:, :n])
-        rec["xhat1"][k] = chihat[:, :n]
-        with np.errstate(over="ignore"):  # huge but finite weights just before divergence
-            rec["W_norm"][k] = np.sqrt((self._view(x, 4) ** 2).sum(axis=2))
-        chi_err[k] = np.linalg.norm(chihat - chi0, axis=1)
-        A_err[k] = np.linalg.norm(Ahat - self.leader.A0, axis=(1, 2))
-        return True
 
     def _first_bad_agent(self, x, bound) -> int:
         q, dq = self._view(x, 0), self._view(x, 1)

@@ -78,7 +78,7 @@ def test_allocation_follows_the_path_and_respects_the_cap():
     t = np.linspace(0, 2 * np.pi, 2000)
     for k in range(len(t)):  # one lap of a unit circle
         allocate_centres(np.array([[np.cos(t[k])]]), np.array([[np.sin(t[k])]]), centers,
-                         active, net.inv_scale2, net.spacing**2)
+                         active, net.inv_scale2, net.spacing**2, np.empty(2))
     first_lap = int(active[0])
     assert 25 <= first_lap <= 30  # circumference 2 pi / spacing 0.1 ~ 63, capped at 30
     c = centers[0, :first_lap]
