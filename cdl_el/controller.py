@@ -73,10 +73,7 @@ def agent_control(i, q, dq, chihat, dchihat, W, Wk, c, S, active, lam, K, Gamma,
     """:func:`control_law` for agent i alone (it reads and writes row i only)."""
     n = q.shape[1]
     P = active[i]
-    for j in range(n):
-        v = chihat[i, n + j] if use_xhat2 else dchihat[i, j]
-        e[i, j] = q[i, j] - chihat[i, j]
-        r[i, j] = dq[i, j] - (v - lam * e[i, j])
+    agent_errors(i, q, dq, chihat, dchihat, lam, use_xhat2, e, r)
     for j in range(n):
         rj = r[i, j]
         if adapt:
@@ -87,6 +84,25 @@ def agent_control(i, q, dq, chihat, dchihat, W, Wk, c, S, active, lam, K, Gamma,
             dW[i, j, :] = 0.0
         y[i, j] = acc
         tau[i, j] = acc - K[j] * rj
+
+
+@njit(cache=True, inline="always")
+def agent_errors(i, q, dq, chihat, dchihat, lam, use_xhat2, e, r):
+    """e_i = q_i - xhat_i1 and r_i = q_i' - qr_i' (row i of e and r)."""
+    n = q.shape[1]
+    for j in range(n):
+        v = chihat[i, n + j] if use_xhat2 else dchihat[i, j]
+        e[i, j] = q[i, j] - chihat[i, j]
+        r[i, j] = dq[i, j] - (v - lam * e[i, j])
+
+
+@njit(cache=True, inline="always", fastmath={"reassoc"})
+def dot(a, b, P):
+    """sum_p a_p b_p over the first P entries (What^T S for one joint, or S . S')."""
+    acc = 0.0
+    for p in range(P):
+        acc += a[p] * b[p]
+    return acc
 
 
 # The two loops below are where a run spends most of its arithmetic. Reassociating the sum

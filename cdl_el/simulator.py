@@ -23,7 +23,7 @@ from numba import carray, njit, types
 from numba.extending import intrinsic
 from numpy.typing import NDArray
 
-from .controller import agent_control, agent_features
+from .controller import agent_errors, agent_features, dot
 from .estimator import agent_estimator, estimator_second_derivative
 from .graph import Graph
 from .leader import Leader
@@ -87,26 +87,27 @@ class SimulationResult:
 
 
 # --- the workspace -------------------------------------------------------------------------
-# Every array the hot loop touches lives in one float64 buffer F or one int64 buffer I, at
-# offsets stored in I. A compiled call then unboxes three arrays instead of twenty-five:
+# Every array the hot loop touches lives in one float64 buffer fw or one int64 buffer iw, at
+# offsets stored in iw. A compiled call then unboxes three arrays instead of twenty-five:
 # numba's argument dispatch costs about 0.1 us per array, as much as the arithmetic of a
 # whole stage of the paper's network. The field ids are compile-time constants in the kernel.
 _FLOAT_FIELDS = (
-    "x", "k0", "k1", "k2", "k3", "xs", "tau", "S", "e", "r", "y", "dxhat", "d2xhat", "z",
+    "x", "k0", "k1", "k2", "k3", "xs", "tau", "S", "G", "rk", "e", "r", "y", "dxhat",
+    "d2xhat", "z",
     "par", "K", "A0", "chi", "grid", "inv_eta2", "inv_scale2", "centers", "in_w", "W_sum",
     "rec_q", "rec_dq", "rec_tau", "rec_e", "rec_r", "rec_H_nn", "rec_dqr", "rec_ddqr",
     "rec_xhat1", "rec_W_norm", "rec_chi_error", "rec_A_error",
 )
 _INT_FIELDS = ("in_ptr", "in_src", "active")
-(F_X, F_K0, F_K1, F_K2, F_K3, F_XS, F_TAU, F_S, F_E, F_R, F_Y, F_DX, F_D2X, F_Z, F_PAR, F_K, F_A0,
- F_CHI, F_GRID, F_IETA, F_ISCALE, F_CENT, F_INW, F_WSUM, F_RQ, F_RDQ, F_RTAU, F_RE, F_RR, F_RH,
- F_RDQR, F_RDDQR, F_RXH, F_RWN, F_RCHI, F_RA) = range(len(_FLOAT_FIELDS))
+(F_X, F_K0, F_K1, F_K2, F_K3, F_XS, F_TAU, F_S, F_G, F_RK, F_E, F_R, F_Y, F_DX, F_D2X, F_Z,
+ F_PAR, F_K, F_A0, F_CHI, F_GRID, F_IETA, F_ISCALE, F_CENT, F_INW, F_WSUM, F_RQ, F_RDQ,
+ F_RTAU, F_RE, F_RR, F_RH, F_RDQR, F_RDDQR, F_RXH, F_RWN, F_RCHI, F_RA) = range(len(_FLOAT_FIELDS))
 J_PTR, J_SRC, J_ACT = range(len(_INT_FIELDS))
-# Integer scalars at the head of I; the kernel itself advances K_REC and N_WIN.
+# Integer scalars at the head of iw; the kernel itself advances K_REC and N_WIN.
 (I_N, I_n, I_P, I_ADAPT, I_XHAT2, I_KIND, I_REC_EVERY, I_GROW, I_BLOCK, I_K_REC, I_N_WIN,
  I_N_REC, I_PMAX, I_NODES, I_EDGES) = range(15)
 # Then the offsets of the float fields (one more: the end of the last field), and of the
-# int fields, which follow in I.
+# int fields, which follow in iw.
 I_FOFF = 16
 I_IOFF = I_FOFF + len(_FLOAT_FIELDS) + 1
 I_HEAD = I_IOFF + len(_INT_FIELDS) + 1
@@ -120,7 +121,7 @@ STEPPED, RECORDED, DIVERGED = 0, 1, 2
 
 @intrinsic
 def _address_to_pointer(typingctx, address):
-    """(int address) -> float64*, so that :func:`numba.carray` can wrap a block of F."""
+    """(int address) -> float64*, so that :func:`numba.carray` can wrap a block of fw."""
     sig = types.CPointer(types.float64)(types.intp)
 
     def codegen(context, builder, signature, args):
@@ -139,51 +140,57 @@ def _address_to_int_pointer(typingctx, address):
     return sig, codegen
 
 
-# Views of F and I for the kernels. numba.carray views carry no reference count: a slice or
-# reshape of F would cost an atomic incref/decref pair (and a reshape a C call) each, and a
-# stage creates dozens of views. They are valid while F and I are, i.e. within one call.
+# Views of fw and iw for the kernels. numba.carray views carry no reference count: a slice or
+# reshape of fw would cost an atomic incref/decref pair (and a reshape a C call) each, and a
+# stage creates dozens of views. They are valid while fw and iw are, i.e. within one call.
 @njit(cache=True)
-def _at(F, offset, shape):
-    """F[offset : offset + prod(shape)] as a C-ordered array of ``shape``."""
-    return carray(_address_to_pointer(F.ctypes.data + 8 * offset), shape)
-
-
-@njit(cache=True)
-def _f(F, I, field):
-    """Field ``field`` of F, flat (its extent ends at the next field's offset)."""
-    o = I[I_FOFF + field]
-    return _at(F, o, (I[I_FOFF + field + 1] - o,))
+def _at(fw, offset, shape):
+    """fw[offset : offset + prod(shape)] as a C-ordered array of ``shape``."""
+    return carray(_address_to_pointer(fw.ctypes.data + 8 * offset), shape)
 
 
 @njit(cache=True)
-def _i(I, field):
-    o = I[I_IOFF + field]
-    return carray(_address_to_int_pointer(I.ctypes.data + 8 * o), (I[I_IOFF + field + 1] - o,))
+def _f(fw, iw, field):
+    """Field ``field`` of fw, flat (its extent ends at the next field's offset)."""
+    o = iw[I_FOFF + field]
+    return _at(fw, o, (iw[I_FOFF + field + 1] - o,))
+
+
+@njit(cache=True)
+def _i(iw, field):
+    o = iw[I_IOFF + field]
+    return carray(_address_to_int_pointer(iw.ctypes.data + 8 * o), (iw[I_IOFF + field + 1] - o,))
 
 
 @njit(cache=True, fastmath={"reassoc"})
-def _rhs(F, I, stage, step, kprev, kout):
-    """One RK4 stage without the plant: xs = x + c kprev, then kout = f(xs) except q''.
+def _rhs(fw, iw, stage, step, kprev, kout):
+    """One RK4 stage without the plant, for every agent.
 
-    ``kprev`` and ``kout`` are field ids (k0..k3). The leader's state at this stage is row
+    The state except the weights: xs = x + c kprev, kout = f(xs) except q''. ``kprev``
+    and ``kout`` are field ids (k0..k3). The leader's state at this stage is row
     ``2 (step - block) + (0, 1, 1, 2)[stage]`` of the exact states on the half-step grid
-    (``chi``, refilled per block). Writes tau (N, n) for the plant call and e, r, y = W^T S
-    for recording. Agents are independent within a stage (layer 1 reads the neighbours'
-    stage state, never their derivatives).
+    (``chi``, refilled per block).
+
+    The weights: What' = G S^T - lambda What with G = -Gamma r, lambda = Gamma sigma, is
+    linear in What, so RK4's stage weights are What_s = A_s What + sum_{t<s} B_st G_t S_t^T
+    (:func:`rk4_weight_coefficients`). The control law needs only What_s^T S_s, i.e.
+    A_s What^T S_s + sum_t B_st G_t (S_t . S_s): one read of What per stage, and the k's of
+    What (most of the state) are never stored. Writes tau (N, n) for the plant call and
+    e, r, y = What_s^T S_s for recording.
+
+    Agents are independent within a stage: layer 1 reads the neighbours' stage state,
+    never their derivatives.
     """
-    N, n, P = I[I_N], I[I_n], I[I_P]
+    N, n, P = iw[I_N], iw[I_n], iw[I_P]
     m = 2 * n
-    par = _f(F, I, F_PAR)
+    par = _f(fw, iw, F_PAR)
     h = par[P_H]
     c = 0.0 if stage == 0 else (h if stage == 3 else 0.5 * h)
-    oq, odq, och = 0, N * n, 2 * N * n
+    odq, och = N * n, 2 * N * n
     oA = och + N * m
     oW = oA + N * m * m
-    ox, oxs = I[I_FOFF + F_X], I[I_FOFF + F_XS]
-    okp, oko = I[I_FOFF + kprev], I[I_FOFF + kout]
-    x, xs, kp, ko = _f(F, I, F_X), _f(F, I, F_XS), _f(F, I, kprev), _f(F, I, kout)
-    # The stage state xs = x + c kprev, except for the weights (most of the state): the
-    # control law reads them as W + c Wk directly.
+    oxs, oko = iw[I_FOFF + F_XS], iw[I_FOFF + kout]
+    x, xs, kp, ko = _f(fw, iw, F_X), _f(fw, iw, F_XS), _f(fw, iw, kprev), _f(fw, iw, kout)
     if c != 0.0:
         for k in range(oW):
             xs[k] = x[k] + c * kp[k]
@@ -192,57 +199,129 @@ def _rhs(F, I, stage, step, kprev, kout):
             xs[k] = x[k]
     for k in range(N * n):
         ko[k] = xs[odq + k]
-    q = _at(F, oxs, (N, n))
-    dq = _at(F, oxs + odq, (N, n))
-    chihat = _at(F, oxs + och, (N, m))
-    Ahat = _at(F, oxs + oA, (N, m, m))
-    W = _at(F, ox + oW, (N, n, P))
-    Wk = _at(F, okp + oW, (N, n, P))
-    kchi = _at(F, oko + och, (N, m))
-    kA = _at(F, oko + oA, (N, m, m))
-    kW = _at(F, oko + oW, (N, n, P))
-    row = 2 * (step - I[I_BLOCK]) + (stage + 1) // 2
-    chi0 = _at(F, I[I_FOFF + F_CHI] + row * m, (m,))
-    A0 = _at(F, I[I_FOFF + F_A0], (m, m))
-    grid = _at(F, I[I_FOFF + F_GRID], (m, I[I_NODES]))
-    inv_eta2 = _f(F, I, F_IETA)
-    centers = _at(F, I[I_FOFF + F_CENT], (N, I[I_PMAX], m))
-    active = _i(I, J_ACT)
-    in_ptr, in_src, in_w = _i(I, J_PTR), _i(I, J_SRC), _f(F, I, F_INW)
-    K = _f(F, I, F_K)
-    z = _f(F, I, F_Z)
-    S = _at(F, I[I_FOFF + F_S], (N, P))
-    tau = _at(F, I[I_FOFF + F_TAU], (N, n))
-    e = _at(F, I[I_FOFF + F_E], (N, n))
-    r = _at(F, I[I_FOFF + F_R], (N, n))
-    y = _at(F, I[I_FOFF + F_Y], (N, n))
-    kind = I[I_KIND]
-    adapt = I[I_ADAPT] != 0
-    use_xhat2 = I[I_XHAT2] != 0
+    q = _at(fw, oxs, (N, n))
+    dq = _at(fw, oxs + odq, (N, n))
+    chihat = _at(fw, oxs + och, (N, m))
+    Ahat = _at(fw, oxs + oA, (N, m, m))
+    W = _at(fw, iw[I_FOFF + F_X] + oW, (N, n, P))
+    kchi = _at(fw, oko + och, (N, m))
+    kA = _at(fw, oko + oA, (N, m, m))
+    row = 2 * (step - iw[I_BLOCK]) + (stage + 1) // 2
+    chi0 = _at(fw, iw[I_FOFF + F_CHI] + row * m, (m,))
+    A0 = _at(fw, iw[I_FOFF + F_A0], (m, m))
+    grid = _at(fw, iw[I_FOFF + F_GRID], (m, iw[I_NODES]))
+    inv_eta2 = _f(fw, iw, F_IETA)
+    centers = _at(fw, iw[I_FOFF + F_CENT], (N, iw[I_PMAX], m))
+    active = _i(iw, J_ACT)
+    in_ptr, in_src, in_w = _i(iw, J_PTR), _i(iw, J_SRC), _f(fw, iw, F_INW)
+    K = _f(fw, iw, F_K)
+    z = _f(fw, iw, F_Z)
+    S_all = _at(fw, iw[I_FOFF + F_S], (4, N, P))
+    G_all = _at(fw, iw[I_FOFF + F_G], (4, N, n))
+    S, G = S_all[stage], G_all[stage]
+    rk = _at(fw, iw[I_FOFF + F_RK], (4, 6))
+    tau = _at(fw, iw[I_FOFF + F_TAU], (N, n))
+    e = _at(fw, iw[I_FOFF + F_E], (N, n))
+    r = _at(fw, iw[I_FOFF + F_R], (N, n))
+    y = _at(fw, iw[I_FOFF + F_Y], (N, n))
+    kind = iw[I_KIND]
+    adapt = iw[I_ADAPT] != 0
+    use_xhat2 = iw[I_XHAT2] != 0
     beta1, beta2, cutoff2 = par[P_BETA1], par[P_BETA2], par[P_CUTOFF2]
-    lam, Gamma, sigma = par[P_LAM], par[P_GAMMA], par[P_SIGMA]
+    lam, Gamma = par[P_LAM], par[P_GAMMA]
+    A_s = rk[stage, 0]
+    D = _f(fw, iw, F_Z)[m : m + 4]
     for i in range(N):
+        Pi = active[i]
         agent_estimator(i, chihat, Ahat, chi0, A0, in_ptr, in_src, in_w, beta1, beta2, kchi,
                         kA)
         agent_features(i, q, dq, kind, grid, inv_eta2, centers, active, cutoff2, S, z)
-        agent_control(i, q, dq, chihat, kchi, W, Wk, c, S, active, lam, K, Gamma, sigma,
-                      adapt, use_xhat2, tau, kW, e, r, y)
-    dxhat = _f(F, I, F_DX)
+        agent_errors(i, q, dq, chihat, kchi, lam, use_xhat2, e, r)
+        if adapt:
+            for t in range(stage):
+                D[t] = rk[stage, 1 + t] * dot(S_all[t, i], S[i], Pi)
+        for j in range(n):
+            acc = A_s * dot(W[i, j], S[i], Pi)
+            if adapt:
+                for t in range(stage):
+                    acc += D[t] * G_all[t, i, j]
+                G[i, j] = -Gamma * r[i, j]
+            y[i, j] = acc
+            tau[i, j] = acc - K[j] * r[i, j]
+    dxhat = _f(fw, iw, F_DX)
     for k in range(N * m):
         dxhat[k] = ko[och + k]
 
 
+@njit(cache=True, fastmath={"reassoc"})
+def _advance_weights(fw, iw):
+    """What <- A_end What + sum_t C_t G_t S_t^T: RK4's weight update (see :func:`_rhs`)."""
+    N, n, P = iw[I_N], iw[I_n], iw[I_P]
+    m = 2 * n
+    oW = 2 * N * n + N * m + N * m * m
+    W = _at(fw, iw[I_FOFF + F_X] + oW, (N, n, P))
+    S_all = _at(fw, iw[I_FOFF + F_S], (4, N, P))
+    G_all = _at(fw, iw[I_FOFF + F_G], (4, N, n))
+    rk = _at(fw, iw[I_FOFF + F_RK], (4, 6))
+    a = rk[0, 5]
+    active = _i(iw, J_ACT)
+    for i in range(N):
+        Pi = active[i]
+        s0, s1, s2, s3 = S_all[0, i], S_all[1, i], S_all[2, i], S_all[3, i]
+        for j in range(n):
+            g0 = rk[1, 5] * G_all[0, i, j]
+            g1 = rk[2, 5] * G_all[1, i, j]
+            g2 = rk[3, 5] * G_all[2, i, j]
+            g3 = rk[3, 4] * G_all[3, i, j]
+            w = W[i, j]
+            for p in range(Pi):
+                w[p] = a * w[p] + (g0 * s0[p] + g1 * s1[p]) + (g2 * s2[p] + g3 * s3[p])
+
+
+def rk4_weight_coefficients(h: float, lam: float) -> NDArray:
+    """Classical RK4 applied to W' = F(t) - lam W, written in terms of W and the F_t.
+
+    With k_s = F_s - lam (W + c_s k_{s-1}), c = (0, h/2, h/2, h), every k_s is
+    u_s W + sum_t V_st F_t, so
+
+        stage weights  W_s   = A_s W + sum_{t<s} B_st F_t,
+        next step      W_new = A_end W + sum_t C_t F_t.
+
+    Returns a (4, 6) table: row s holds A_s, B_s0..B_s2 in columns 0-3; the free slots
+    hold A_end (row 0, column 5), C_0..C_2 (rows 1-3, column 5) and C_3 (row 3, column 4).
+    Identical to RK4 on the full state up to rounding (``tests/test_reference.py``).
+    """
+    c = (0.0, 0.5 * h, 0.5 * h, h)
+    b = np.array([1.0, 2.0, 2.0, 1.0]) * (h / 6.0)
+    u = np.zeros(4)
+    V = np.zeros((4, 4))
+    table = np.zeros((4, 6))
+    for s in range(4):
+        u_prev = u[s - 1] if s else 0.0
+        V_prev = V[s - 1] if s else np.zeros(4)
+        table[s, 0] = 1.0 + c[s] * u_prev
+        table[s, 1:4] = (c[s] * V_prev)[:3]
+        u[s] = -lam - lam * c[s] * u_prev
+        V[s] = -lam * c[s] * V_prev
+        V[s, s] = 1.0
+    C = b @ V
+    table[0, 5] = 1.0 + b @ u
+    table[1, 5], table[2, 5], table[3, 5] = C[0], C[1], C[2]
+    table[3, 4] = C[3]
+    return table
+
+
 @njit(cache=True)
-def _record(F, I, step) -> bool:
+def _record(fw, iw, step) -> bool:
     """Record the signals at x (stage 0 just ran there); False if the state diverged.
 
     Also adds What to the learning window's running sum when t = step h lies in it.
     """
-    N, n, P = I[I_N], I[I_n], I[I_P]
+    N, n, P = iw[I_N], iw[I_n], iw[I_P]
     m = 2 * n
-    par = _f(F, I, F_PAR)
-    x = _f(F, I, F_X)
-    ox = I[I_FOFF + F_X]
+    par = _f(fw, iw, F_PAR)
+    x = _f(fw, iw, F_X)
+    ox = iw[I_FOFF + F_X]
     oA = 2 * N * n + N * m
     oW = oA + N * m * m
     bound = par[P_BOUND]
@@ -252,46 +331,46 @@ def _record(F, I, step) -> bool:
     for k in range(2 * N * n):
         if abs(x[k]) > bound:
             return False
-    kr = I[I_K_REC]
-    dq = _at(F, ox + N * n, (N, n))
-    chihat = _at(F, ox + 2 * N * n, (N, m))
-    Ahat = _at(F, ox + oA, (N, m, m))
-    W = _at(F, ox + oW, (N, n, P))
-    dxhat = _at(F, I[I_FOFF + F_DX], (N, m))
-    d2xhat = _at(F, I[I_FOFF + F_D2X], (N, m))
-    e = _at(F, I[I_FOFF + F_E], (N, n))
-    row = 2 * (step - I[I_BLOCK])
-    chi0 = _at(F, I[I_FOFF + F_CHI] + row * m, (m,))
-    A0 = _at(F, I[I_FOFF + F_A0], (m, m))
+    kr = iw[I_K_REC]
+    dq = _at(fw, ox + N * n, (N, n))
+    chihat = _at(fw, ox + 2 * N * n, (N, m))
+    Ahat = _at(fw, ox + oA, (N, m, m))
+    W = _at(fw, ox + oW, (N, n, P))
+    dxhat = _at(fw, iw[I_FOFF + F_DX], (N, m))
+    d2xhat = _at(fw, iw[I_FOFF + F_D2X], (N, m))
+    e = _at(fw, iw[I_FOFF + F_E], (N, n))
+    row = 2 * (step - iw[I_BLOCK])
+    chi0 = _at(fw, iw[I_FOFF + F_CHI] + row * m, (m,))
+    A0 = _at(fw, iw[I_FOFF + F_A0], (m, m))
     lam = par[P_LAM]
-    if I[I_XHAT2] == 0:
-        dchi0 = _f(F, I, F_Z)[:m]
+    if iw[I_XHAT2] == 0:
+        dchi0 = _f(fw, iw, F_Z)[:m]
         for a in range(m):
             s = 0.0
             for b in range(m):
                 s += A0[a, b] * chi0[b]
             dchi0[a] = s
-        kA = _at(F, I[I_FOFF + F_K0] + oA, (N, m, m))
-        estimator_second_derivative(chihat, Ahat, dxhat, kA, dchi0, _i(I, J_PTR),
-                                    _i(I, J_SRC), _f(F, I, F_INW), par[P_BETA1], d2xhat)
+        kA = _at(fw, iw[I_FOFF + F_K0] + oA, (N, m, m))
+        estimator_second_derivative(chihat, Ahat, dxhat, kA, dchi0, _i(iw, J_PTR),
+                                    _i(iw, J_SRC), _f(fw, iw, F_INW), par[P_BETA1], d2xhat)
     size = N * n
     lo = kr * size
-    for field, src in ((F_RQ, F_X), (F_RTAU, F_TAU), (F_RE, F_E), (F_RR, F_R), (F_RH, F_Y)):
-        dst, s_ = _f(F, I, field), _f(F, I, src)
+    for dst_id, src_id in ((F_RQ, F_X), (F_RTAU, F_TAU), (F_RE, F_E), (F_RR, F_R), (F_RH, F_Y)):
+        dst, s_ = _f(fw, iw, dst_id), _f(fw, iw, src_id)
         for k in range(size):
             dst[lo + k] = s_[k]
-    rdq = _f(F, I, F_RDQ)
+    rdq = _f(fw, iw, F_RDQ)
     for k in range(size):
         rdq[lo + k] = x[size + k]
-    rdqr = _at(F, I[I_FOFF + F_RDQR] + lo, (N, n))
-    rddqr = _at(F, I[I_FOFF + F_RDDQR] + lo, (N, n))
-    rxh = _at(F, I[I_FOFF + F_RXH] + lo, (N, n))
-    rwn = _at(F, I[I_FOFF + F_RWN] + lo, (N, n))
-    rchi = _at(F, I[I_FOFF + F_RCHI] + kr * N, (N,))
-    rA = _at(F, I[I_FOFF + F_RA] + kr * N, (N,))
+    rdqr = _at(fw, iw[I_FOFF + F_RDQR] + lo, (N, n))
+    rddqr = _at(fw, iw[I_FOFF + F_RDDQR] + lo, (N, n))
+    rxh = _at(fw, iw[I_FOFF + F_RXH] + lo, (N, n))
+    rwn = _at(fw, iw[I_FOFF + F_RWN] + lo, (N, n))
+    rchi = _at(fw, iw[I_FOFF + F_RCHI] + kr * N, (N,))
+    rA = _at(fw, iw[I_FOFF + F_RA] + kr * N, (N,))
     for i in range(N):
         for j in range(n):
-            if I[I_XHAT2] != 0:
+            if iw[I_XHAT2] != 0:
                 v, dv = chihat[i, n + j], dxhat[i, n + j]
             else:
                 v, dv = dxhat[i, j], d2xhat[i, j]
@@ -314,53 +393,57 @@ def _record(F, I, step) -> bool:
         rA[i] = np.sqrt(s)
     t = step * par[P_H]
     if par[P_WIN_LO] - 1e-9 <= t <= par[P_WIN_HI] + 1e-9:
-        W_sum = _f(F, I, F_WSUM)
+        W_sum = _f(fw, iw, F_WSUM)
         for k in range(W_sum.size):
             W_sum[k] += x[oW + k]
-        I[I_N_WIN] += 1
-    I[I_K_REC] = kr + 1
+        iw[I_N_WIN] += 1
+    iw[I_K_REC] = kr + 1
     return True
 
 
 @njit(cache=True)
-def stage_kernel(F, I, acc, stage, step) -> int:
+def stage_kernel(fw, iw, acc, stage, step) -> int:
     """Everything one RK4 stage needs besides the plant, for every agent.
 
     ``acc`` is the plant's q'' at the previous stage (stage 0: at the previous step's last
     stage), which completes that stage's derivative. Stage 0 also finishes the previous
-    step (x <- x + h/6 (k0 + 2 k1 + 2 k2 + k3)), allocates centres of a trajectory network,
+    step (x <- x + h/6 (k0 + 2 k1 + 2 k2 + k3), the weights by :func:`_advance_weights`),
+    allocates centres of a trajectory network,
     and records every ``record_every`` steps. Returns RECORDED, DIVERGED or STEPPED.
     """
-    N, n = I[I_N], I[I_n]
+    N, n = iw[I_N], iw[I_n]
     lo = N * n
     if stage == 0:
         if step > 0:
-            k3 = _f(F, I, F_K3)
+            k3 = _f(fw, iw, F_K3)
             for k in range(lo):
                 k3[lo + k] = acc[k]
-            x = _f(F, I, F_X)
-            k0, k1, k2 = _f(F, I, F_K0), _f(F, I, F_K1), _f(F, I, F_K2)
-            w = _f(F, I, F_PAR)[P_H] / 6.0
-            for k in range(x.size):
+            x = _f(fw, iw, F_X)
+            k0, k1, k2 = _f(fw, iw, F_K0), _f(fw, iw, F_K1), _f(fw, iw, F_K2)
+            w = _f(fw, iw, F_PAR)[P_H] / 6.0
+            for k in range(k0.size):
                 x[k] += w * (k0[k] + 2.0 * k1[k] + 2.0 * k2[k] + k3[k])
-        if I[I_GROW] != 0 and step % ALLOCATE_EVERY == 0:
-            ox, m = I[I_FOFF + F_X], 2 * n
-            allocate_centres(_at(F, ox, (N, n)), _at(F, ox + lo, (N, n)),
-                             _at(F, I[I_FOFF + F_CENT], (N, I[I_PMAX], m)), _i(I, J_ACT),
-                             _f(F, I, F_ISCALE), _f(F, I, F_PAR)[P_SPACING2], _f(F, I, F_Z))
-        _rhs(F, I, 0, step, F_K3, F_K0)
-        if step % I[I_REC_EVERY] == 0 and I[I_K_REC] < I[I_N_REC]:
-            return RECORDED if _record(F, I, step) else DIVERGED
+            if iw[I_ADAPT] != 0:
+                _advance_weights(fw, iw)
+        if iw[I_GROW] != 0 and step % ALLOCATE_EVERY == 0:
+            ox, m = iw[I_FOFF + F_X], 2 * n
+            centers = _at(fw, iw[I_FOFF + F_CENT], (N, iw[I_PMAX], m))
+            allocate_centres(_at(fw, ox, (N, n)), _at(fw, ox + lo, (N, n)), centers,
+                             _i(iw, J_ACT), _f(fw, iw, F_ISCALE), _f(fw, iw, F_PAR)[P_SPACING2],
+                             _f(fw, iw, F_Z)[:m])
+        _rhs(fw, iw, 0, step, F_K3, F_K0)
+        if step % iw[I_REC_EVERY] == 0 and iw[I_K_REC] < iw[I_N_REC]:
+            return RECORDED if _record(fw, iw, step) else DIVERGED
         return STEPPED
-    kprev = _f(F, I, F_K0 + stage - 1)
+    kprev = _f(fw, iw, F_K0 + stage - 1)
     for k in range(lo):
         kprev[lo + k] = acc[k]
-    _rhs(F, I, stage, step, F_K0 + stage - 1, F_K0 + stage)
+    _rhs(fw, iw, stage, step, F_K0 + stage - 1, F_K0 + stage)
     return STEPPED
 
 
 def _workspace(floats: dict, ints: dict) -> tuple[NDArray, NDArray, dict, dict]:
-    """Pack the fields into (F, I) and return flat views of each.
+    """Pack the fields into (fw, iw) and return flat views of each.
 
     A field's value is its initial content (an array), its size (zeros), or (size, fill).
     """
@@ -378,12 +461,12 @@ def _workspace(floats: dict, ints: dict) -> tuple[NDArray, NDArray, dict, dict]:
         return np.concatenate([[0], np.cumsum(out)]).astype(np.int64)
 
     foff, ioff = sizes(floats), sizes(ints)
-    F = np.zeros(foff[-1])
-    I = np.zeros(I_HEAD + ioff[-1], dtype=np.int64)
-    I[I_FOFF : I_FOFF + foff.size] = foff
-    I[I_IOFF : I_IOFF + ioff.size] = ioff + I_HEAD
-    fv = {k: F[foff[j] : foff[j + 1]] for j, k in enumerate(floats)}
-    iv = {k: I[I_HEAD + ioff[j] : I_HEAD + ioff[j + 1]] for j, k in enumerate(ints)}
+    fw = np.zeros(foff[-1])
+    iw = np.zeros(I_HEAD + ioff[-1], dtype=np.int64)
+    iw[I_FOFF : I_FOFF + foff.size] = foff
+    iw[I_IOFF : I_IOFF + ioff.size] = ioff + I_HEAD
+    fv = {k: fw[foff[j] : foff[j + 1]] for j, k in enumerate(floats)}
+    iv = {k: iw[I_HEAD + ioff[j] : I_HEAD + ioff[j + 1]] for j, k in enumerate(ints)}
     for k, v in floats.items():
         if isinstance(v, tuple):
             fv[k][:] = v[1]
@@ -391,7 +474,7 @@ def _workspace(floats: dict, ints: dict) -> tuple[NDArray, NDArray, dict, dict]:
             fv[k][:] = np.asarray(v, dtype=float).ravel()
     for k, v in ints.items():
         iv[k][:] = np.asarray(v).ravel()
-    return F, I, fv, iv
+    return fw, iw, fv, iv
 
 
 class ClosedLoop:
@@ -499,13 +582,15 @@ class ClosedLoop:
              P_BOUND, P_SPACING2]] = (
             dt, g.beta1, g.beta2, g.lam, g.Gamma, g.sigma, net.cutoff**2 if kind else 0.0,
             window[0], window[1], divergence_bound, spacing2)
-        X = self.x0.size
+        oW = int(self.offsets[4])
         rec = n_rec * N * n
         nan = np.nan
         floats = {
-            "x": self.x0, "k0": X, "k1": X, "k2": X, "k3": X, "xs": self.offsets[4],
-            "tau": N * n, "S": N * P, "e": N * n, "r": N * n, "y": N * n, "dxhat": N * m,
-            "d2xhat": N * m, "z": m, "par": par,
+            "x": self.x0, "k0": oW, "k1": oW, "k2": oW, "k3": oW, "xs": oW,
+            "tau": N * n, "S": 4 * N * P, "G": 4 * N * n,
+            "rk": rk4_weight_coefficients(dt, g.Gamma * g.sigma if self.adapt else 0.0),
+            "e": N * n, "r": N * n, "y": N * n, "dxhat": N * m,
+            "d2xhat": N * m, "z": m + 4, "par": par,
             "K": np.broadcast_to(np.asarray(g.K, dtype=float), (n,)),
             "A0": self.leader.A0, "chi": (2 * LEADER_BLOCK + 1) * m, "grid": grid,
             "inv_eta2": net.inv_eta2, "inv_scale2": inv_scale2, "centers": self.centers,
@@ -515,8 +600,8 @@ class ClosedLoop:
             "rec_chi_error": (n_rec * N, nan), "rec_A_error": (n_rec * N, nan),
         }
         ints = {"in_ptr": graph.in_ptr, "in_src": graph.in_src, "active": self.active}
-        F, I, fv, iv = _workspace(floats, ints)
-        I[[I_N, I_n, I_P, I_ADAPT, I_XHAT2, I_KIND, I_REC_EVERY, I_GROW, I_N_REC, I_PMAX,
+        fw, iw, fv, iv = _workspace(floats, ints)
+        iw[[I_N, I_n, I_P, I_ADAPT, I_XHAT2, I_KIND, I_REC_EVERY, I_GROW, I_N_REC, I_PMAX,
            I_NODES, I_EDGES]] = (
             N, n, P, int(self.adapt), int(g.use_xhat2), kind, record_every,
             int(kind == 1 and net.allocate and self.adapt), n_rec, self.centers.shape[1],
@@ -544,8 +629,8 @@ class ClosedLoop:
                 block_start = step
                 block_rows = 2 * min(LEADER_BLOCK, steps - step + 1) + 1
                 chi[:block_rows] = self.leader.states_on_grid(step * dt, 0.5 * dt, block_rows)
-                I[I_BLOCK] = step
-            code = kernel(F, I, acc, 0, step)
+                iw[I_BLOCK] = step
+            code = kernel(fw, iw, acc, 0, step)
             if code != STEPPED:
                 t = step * dt
                 if code == DIVERGED:
@@ -566,23 +651,23 @@ class ClosedLoop:
                 break
             if single is not None:
                 acc = aba(model, data, xq, xdq, tau, *conv)
-                kernel(F, I, acc, 1, step)
+                kernel(fw, iw, acc, 1, step)
                 acc = aba(model, data, xq, xdq, tau, *conv)
-                kernel(F, I, acc, 2, step)
+                kernel(fw, iw, acc, 2, step)
                 acc = aba(model, data, xq, xdq, tau, *conv)
-                kernel(F, I, acc, 3, step)
+                kernel(fw, iw, acc, 3, step)
                 acc = aba(model, data, xq, xdq, tau, *conv)
             else:
                 acc = accel(xq, xdq, tau)
-                kernel(F, I, acc, 1, step)
+                kernel(fw, iw, acc, 1, step)
                 acc = accel(xq, xdq, tau)
-                kernel(F, I, acc, 2, step)
+                kernel(fw, iw, acc, 2, step)
                 acc = accel(xq, xdq, tau)
-                kernel(F, I, acc, 3, step)
+                kernel(fw, iw, acc, 3, step)
                 acc = accel(xq, xdq, tau)
 
         wall = time.perf_counter() - started
-        k_rec, n_window = int(I[I_K_REC]), int(I[I_N_WIN])
+        k_rec, n_window = int(iw[I_K_REC]), int(iw[I_N_WIN])
         shape = (n_rec, N, n)
         recs = {k: fv[f"rec_{k}"].reshape(shape)[:k_rec].copy()
                 for k in ("q", "dq", "tau", "e", "r", "H_nn", "dqr", "ddqr", "xhat1",
