@@ -95,14 +95,20 @@ class Leader:
     def states_on_grid(self, t0: float, h: float, count: int) -> NDArray:
         """chi0 at ``t0 + k h`` for k = 0..count-1, shape (count, 2n), exact to round-off.
 
-        One matrix exponential for the base time and a batch of exponentials of
-        ``A0 k h``, so nothing accumulates across the grid.
+        One matrix exponential for the base time, and expm(A0 k h) for every k as the
+        product of two exponentials, expm(A0 B a h) expm(A0 b h) with k = a B + b and
+        B ~ sqrt(count): about 2 sqrt(count) exponentials, one rounding step per entry,
+        nothing accumulates across the grid.
         """
         base = expm(self.A0 * t0) @ self.chi0
         key = (float(h), int(count))
         offsets = self._offset_cache.get(key)
         if offsets is None:
-            offsets = expm(self.A0 * (h * np.arange(count))[:, None, None])
+            B = max(1, int(np.ceil(np.sqrt(count))))
+            fine = expm(self.A0 * (h * np.arange(B))[:, None, None])
+            coarse = expm(self.A0 * (h * B * np.arange(-(-count // B)))[:, None, None])
+            m = self.A0.shape[0]
+            offsets = (coarse[:, None] @ fine[None]).reshape(-1, m, m)[:count]
             self._offset_cache = {key: offsets}  # keep one grid: the simulator reuses it
         return offsets @ base
 

@@ -43,8 +43,9 @@ def _prefixed(model: pin.Model, prefix: str) -> pin.Model:
 
 
 def _symmetric(M: NDArray) -> NDArray:
-    """The full mass matrix from CRBA's output, which fills only the upper triangle."""
-    return np.triu(M) + np.triu(M, 1).T
+    """The full mass matrix from CRBA's output, which fills only the upper triangle
+    (a single (nv, nv) matrix or a stack of them)."""
+    return np.triu(M) + np.swapaxes(np.triu(M, 1), -1, -2)
 
 
 class Plant:
@@ -133,24 +134,37 @@ class Plant:
         return pin.computeGeneralizedGravity(self.models[agent], self.datas[agent],
                                              self._config(agent, q)).copy()
 
-    def true_H(self, q: NDArray, dq: NDArray, dqr: NDArray, ddqr: NDArray) -> NDArray:
-        """H = M(q) qr'' + C(q, q') qr' + g(q) for samples (..., N, n); same shape out."""
+    def true_H(self, q: NDArray, dq: NDArray, dqr: NDArray, ddqr: NDArray,
+               chunk: int = 256) -> NDArray:
+        """H = M(q) qr'' + C(q, q') qr' + g(q) for samples (..., N, n); same shape out.
+
+        Per merged group and sample, three Pinocchio calls (CRBA, Coriolis matrix, gravity)
+        serve every agent of the group; the products are then taken for a chunk of samples
+        at once.
+        """
         q, dq, dqr, ddqr = (np.asarray(a, dtype=float) for a in (q, dq, dqr, ddqr))
         shape = q.shape
-        flat = [a.reshape(-1, self.N, self.n) for a in (q, dq, dqr, ddqr)]
-        out = np.empty_like(flat[0])
-        # Per merged group: M is block-diagonal and C, g stack, so three calls per sample
-        # serve every agent of the group.
-        for t in range(out.shape[0]):
-            qt, dqt = flat[0][t].ravel(), flat[1][t].ravel()
-            dqr_t, ddqr_t = flat[2][t].ravel(), flat[3][t].ravel()
-            row = out[t].reshape(-1)
-            for lo, hi, m, d, neutral in self.groups:
-                qg = qt[lo:hi] if m.nq == m.nv else pin.integrate(m, neutral, qt[lo:hi])
-                M = _symmetric(pin.crba(m, d, qg))
-                C = pin.computeCoriolisMatrix(m, d, qg, dqt[lo:hi])
-                g = pin.computeGeneralizedGravity(m, d, qg)
-                row[lo:hi] = M @ ddqr_t[lo:hi] + C @ dqr_t[lo:hi] + g
+        flat = [a.reshape(-1, self.N * self.n) for a in (q, dq, dqr, ddqr)]
+        T = flat[0].shape[0]
+        out = np.empty((T, self.N * self.n))
+        for lo, hi, m, d, neutral in self.groups:
+            nv = hi - lo
+            continuous = m.nq != m.nv
+            for t0 in range(0, T, chunk):
+                t1 = min(T, t0 + chunk)
+                M = np.empty((t1 - t0, nv, nv))
+                C = np.empty_like(M)
+                g = np.empty((t1 - t0, nv))
+                for k in range(t1 - t0):
+                    qg = flat[0][t0 + k, lo:hi]
+                    if continuous:
+                        qg = pin.integrate(m, neutral, qg)
+                    M[k] = pin.crba(m, d, qg)
+                    C[k] = pin.computeCoriolisMatrix(m, d, qg, flat[1][t0 + k, lo:hi])
+                    g[k] = pin.computeGeneralizedGravity(m, d, qg)
+                out[t0:t1, lo:hi] = (
+                    (_symmetric(M) @ flat[3][t0:t1, lo:hi, None])[..., 0]
+                    + (C @ flat[2][t0:t1, lo:hi, None])[..., 0] + g)
         return out.reshape(shape)
 
     def inverse_dynamics(self, agent: int, q: NDArray, dq: NDArray, ddq: NDArray) -> NDArray:

@@ -116,7 +116,7 @@ class LatticeRBF:
 
 
 def gaussian_features(Z: ArrayLike, centers: ArrayLike, eta: ArrayLike) -> NDArray:
-    """Direct evaluation S_k(Z) = exp(-sum_d ((Z_d - c_kd) / eta_kd)^2) for a batch.
+    """S_k(Z) = exp(-sum_d ((Z_d - c_kd) / eta_kd)^2) for a batch of inputs.
 
     The format of a saved learned model; needs nothing but NumPy.
 
@@ -130,15 +130,20 @@ def gaussian_features(Z: ArrayLike, centers: ArrayLike, eta: ArrayLike) -> NDArr
     """
     Z = np.asarray(Z, dtype=float)
     centers = np.asarray(centers, dtype=float)
-    eta = np.broadcast_to(np.asarray(eta, dtype=float), centers.shape)
+    inv = 1.0 / np.broadcast_to(np.asarray(eta, dtype=float), centers.shape) ** 2
     single = Z.ndim == 1
     Z = np.atleast_2d(Z)
+    # sum_d (Z_d - c_kd)^2 / eta_kd^2 expanded into three matrix products (no (T, P, d)
+    # temporary); the cancellation error is ~1e-15 of |Z / eta|^2, far below the features'
+    # use. Clipped at 0 where rounding makes a zero distance slightly negative.
+    const = np.sum(centers**2 * inv, axis=1)
+    scaled = (centers * inv).T
     out = np.empty((Z.shape[0], centers.shape[0]))
-    # Chunk over samples to bound the (chunk, P, d) temporary.
-    chunk = max(1, int(2e6 // max(1, centers.size)))
+    chunk = max(1, int(4e6 // max(1, centers.shape[0])))  # bounds the (chunk, P) temporaries
     for lo in range(0, Z.shape[0], chunk):
-        u = (Z[lo : lo + chunk, None, :] - centers[None]) / eta[None]
-        out[lo : lo + chunk] = np.exp(-np.einsum("tpd,tpd->tp", u, u))
+        z = Z[lo : lo + chunk]
+        exponent = (z**2) @ inv.T - 2.0 * (z @ scaled) + const
+        out[lo : lo + chunk] = np.exp(-np.maximum(exponent, 0.0))
     return out[0] if single else out
 
 
