@@ -29,8 +29,6 @@ def control_law(
     chihat: NDArray,
     dchihat: NDArray,
     W: NDArray,
-    Wk: NDArray,
-    c: float,
     S: NDArray,
     active: NDArray,
     lam: float,
@@ -45,15 +43,15 @@ def control_law(
     r: NDArray,
     y: NDArray,
 ) -> None:
-    """All agents' control torques and weight derivatives, at weights What = W + c Wk.
+    """All agents' control torques and weight derivatives at weights What = W.
 
-    Passing the RK4 stage's weights as ``W + c Wk`` (instead of materialising them) lets
-    one pass over the neurons read W and Wk and write dW: the weights are most of the state.
+    The simulator evaluates the same law stage by stage with RK4's weights in closed form
+    (:mod:`cdl_el.simulator`); this is the law itself, one equation per line.
 
     Args:
         q, dq: (N, n) joint positions and velocities.
         chihat, dchihat: (N, 2n) estimator state and its derivative (layer 1).
-        W, Wk, c: (N, n, P) weights What = W + c Wk, one row of P per joint (What_i^T).
+        W: (N, n, P) weights, one row of P per joint (What_i^T).
         S: (N, P) features S(Z_i), Z_i = (q_i, dq_i) (see :mod:`cdl_el.rbf`).
         active: (N,) neurons in use per agent; slots beyond hold S = 0 and W = 0.
         lam, K, Gamma, sigma: gains; K is the (n,) diagonal of the feedback matrix.
@@ -62,28 +60,17 @@ def control_law(
         tau, e, r, y: (N, n) outputs: torque, position error, filtered error, W^T S.
         dW: (N, n, P) output: weight derivatives.
     """
-    for i in range(q.shape[0]):
-        agent_control(i, q, dq, chihat, dchihat, W, Wk, c, S, active, lam, K, Gamma, sigma,
-                      adapt, use_xhat2, tau, dW, e, r, y)
-
-
-@njit(cache=True, inline="always")
-def agent_control(i, q, dq, chihat, dchihat, W, Wk, c, S, active, lam, K, Gamma, sigma, adapt,
-                  use_xhat2, tau, dW, e, r, y):
-    """:func:`control_law` for agent i alone (it reads and writes row i only)."""
     n = q.shape[1]
-    P = active[i]
-    agent_errors(i, q, dq, chihat, dchihat, lam, use_xhat2, e, r)
-    for j in range(n):
-        rj = r[i, j]
-        if adapt:
-            acc = _dot_and_rate(W[i, j], Wk[i, j], c, S[i], P, -Gamma * rj, -Gamma * sigma,
-                                dW[i, j])
-        else:
-            acc = _dot(W[i, j], Wk[i, j], c, S[i], P)
+    for i in range(q.shape[0]):
+        P = active[i]
+        agent_errors(i, q, dq, chihat, dchihat, lam, use_xhat2, e, r)
+        for j in range(n):
+            y[i, j] = dot(W[i, j], S[i], P)
+            tau[i, j] = y[i, j] - K[j] * r[i, j]
             dW[i, j, :] = 0.0
-        y[i, j] = acc
-        tau[i, j] = acc - K[j] * rj
+            if adapt:
+                for p in range(P):
+                    dW[i, j, p] = -Gamma * (S[i, p] * r[i, j] + sigma * W[i, j, p])
 
 
 @njit(cache=True, inline="always")
@@ -96,34 +83,16 @@ def agent_errors(i, q, dq, chihat, dchihat, lam, use_xhat2, e, r):
         r[i, j] = dq[i, j] - (v - lam * e[i, j])
 
 
+# What^T S is where a run spends most of its arithmetic. Reassociating the sum lets LLVM keep
+# it in SIMD registers (about 2x here): the bits then depend on the CPU's vector width but on
+# nothing else, so a rerun on the same machine is identical. (Inlined code takes the flags of
+# its caller: the simulator's stage kernel is compiled with the same one.)
 @njit(cache=True, inline="always", fastmath={"reassoc"})
 def dot(a, b, P):
     """sum_p a_p b_p over the first P entries (What^T S for one joint, or S . S')."""
     acc = 0.0
     for p in range(P):
         acc += a[p] * b[p]
-    return acc
-
-
-# The two loops below are where a run spends most of its arithmetic. Reassociating the sum
-# lets LLVM keep it in SIMD registers (about 2x here): the bits then depend on the CPU's
-# vector width, but not on anything else, so a rerun on the same machine is identical.
-@njit(cache=True, inline="always")
-def _dot_and_rate(w, wk, c, s, P, gr, gs, dw):
-    """sum_p (w + c wk)_p s_p, and dw = gr s + gs (w + c wk), over the first P entries."""
-    acc = 0.0
-    for p in range(P):
-        wp = w[p] + c * wk[p]
-        acc += wp * s[p]
-        dw[p] = gr * s[p] + gs * wp
-    return acc
-
-
-@njit(cache=True, inline="always")
-def _dot(w, wk, c, s, P):
-    acc = 0.0
-    for p in range(P):
-        acc += (w[p] + c * wk[p]) * s[p]
     return acc
 
 

@@ -13,7 +13,8 @@ The true ``H_i = M_i qr'' + C_i qr' + g_i`` is computed here for evaluation only
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from functools import partial
 
 import numpy as np
 import pinocchio as pin
@@ -89,29 +90,33 @@ class Plant:
             return theta
         return pin.integrate(self.models[agent], self._neutrals[agent], theta)
 
-    def single_call(self) -> tuple | None:
-        """``(f, model, data, extra)`` with ``f(model, data, q, dq, tau, *extra)`` = q'' of
-        every agent, when one merged model holds them all (no continuous joints); else None.
+    def bind(self, q: NDArray, dq: NDArray, tau: NDArray) -> Callable[[], NDArray]:
+        """A zero-argument callable returning q'' (N n,) of every agent for the current
+        contents of the flat buffers ``q``, ``dq``, ``tau`` (they are read at each call).
 
-        The simulator's hot loop calls ``f`` directly: each Python-level indirection costs
-        about as much as the ABA of one small arm.
+        For the simulator's hot loop: the views into the buffers are made once, so a call
+        is only the ABA calls (one per merged group) and, with several groups, a
+        concatenation; each Python-level indirection costs about as much as the ABA of one
+        small arm.
         """
-        if not self._single:
-            return None
-        return pin.aba, self.merged, self.merged_data, _CONVENTION
+        if self._single:
+            return partial(pin.aba, self.merged, self.merged_data, q, dq, tau, *_CONVENTION)
+        parts = [(model, data, neutral, q[lo:hi], dq[lo:hi], tau[lo:hi], model.nq != model.nv)
+                 for lo, hi, model, data, neutral in self.groups]
+        aba, integrate, concatenate = pin.aba, pin.integrate, np.concatenate
+
+        def acceleration() -> NDArray:
+            return concatenate([
+                aba(m, d, integrate(m, nu, qg) if cont else qg, dqg, taug, *_CONVENTION)
+                for m, d, nu, qg, dqg, taug, cont in parts])
+
+        return acceleration
 
     def acceleration(self, q: NDArray, dq: NDArray, tau: NDArray) -> NDArray:
         """q'' of all agents, flat (N n,), from flat q, q', tau: one ABA call per merged
         group (a single call when N n <= MAX_MERGED_DOF)."""
-        if self._single:
-            return pin.aba(self.merged, self.merged_data, q, dq, tau, *_CONVENTION)
-        out = np.empty(self.N * self.n)
-        for lo, hi, model, data, neutral in self.groups:
-            qg = q[lo:hi]
-            if model.nq != model.nv:
-                qg = pin.integrate(model, neutral, qg)
-            out[lo:hi] = pin.aba(model, data, qg, dq[lo:hi], tau[lo:hi], *_CONVENTION)
-        return out
+        return self.bind(np.asarray(q, dtype=float), np.asarray(dq, dtype=float),
+                         np.asarray(tau, dtype=float))()
 
     def acceleration_per_agent(self, q: NDArray, dq: NDArray, tau: NDArray) -> NDArray:
         """q'' (N, n) from (N, n) inputs, one ABA call per agent (reference path)."""

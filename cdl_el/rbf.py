@@ -18,7 +18,7 @@ This module is part of the learner: it never sees the plant.
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+from numba import njit, uint64
 from numpy.typing import ArrayLike, NDArray
 
 from .errors import ConfigError
@@ -39,17 +39,19 @@ def lattice_features(z: NDArray, grid: NDArray, inv_eta2: NDArray, out: NDArray)
     """
     dim, k = grid.shape
     out[0] = 1.0
-    size = 1
     # Build from the least significant dimension up, so every inner loop runs forward
-    # over a contiguous block: out[c * size + idx] = g_d[c] * out[idx].
+    # over a contiguous block: out[c * size + idx] = g_d[c] * out[idx]. Unsigned indices
+    # spare numba's negative-index wraparound, which keeps these loops from vectorising
+    # (about 2x for the paper's lattice).
+    size = uint64(1)
     for d in range(dim - 1, -1, -1):
         for c in range(k - 1, -1, -1):
             u = z[d] - grid[d, c]
             gc = np.exp(-u * u * inv_eta2[d])
-            base = c * size
+            base = uint64(c) * size
             for idx in range(size):
                 out[base + idx] = out[idx] * gc
-        size *= k
+        size *= uint64(k)
 
 
 class LatticeRBF:

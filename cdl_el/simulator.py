@@ -1,15 +1,22 @@
 """The closed loop: leader -> layer 1 -> layer 2 -> plant, integrated with fixed-step RK4.
 
-State of the whole network, one flat vector (so one RK4 combine serves everything):
+State of the whole network, one flat vector:
 
     x = [q (N n) | q' (N n) | chihat (N 2n) | Ahat (N 2n 2n) | What^T (N n P)]
 
-Per RK4 stage, one compiled kernel evaluates layer 1 and layer 2 for every agent
-(:func:`learner_rhs`); the plant's q'' comes from one merged Pinocchio ABA call. The
-leader enters only through its exact state chi0(t) at the stage times.
+The hot loop per RK4 step is eight calls: four Pinocchio ABA calls on a merged model (the
+plant's q'' for every agent at once) and four calls of one compiled kernel
+(:func:`stage_kernel`) that evaluates layer 1 and layer 2 of every agent at the stage state.
+The kernel's first call in a step also completes the previous step, records every
+``record_every`` steps (with the divergence check and the running sum of What over the
+learning window) and allocates centres of a trajectory network. The leader enters only
+through its exact state chi0(t) at the stage times, precomputed per block of steps.
 
-Recording (every ``record_every`` steps) and the running mean of What over the learning
-window happen outside the kernels; the true H is evaluated after the run.
+The weights, most of the state, are integrated by the same RK4 in closed form (their ODE is
+linear in What, :func:`rk4_weight_coefficients`): one read of What per stage and one update
+per step, instead of four stored stage derivatives. ``tests/test_reference.py`` proves the
+result equals the plain implementation (:mod:`cdl_el.reference`). The true H is evaluated
+after the run.
 """
 
 from __future__ import annotations
@@ -167,29 +174,23 @@ def _rhs(fw, iw, stage, step, kprev, kout):
     """One RK4 stage without the plant, for every agent.
 
     The state except the weights: xs = x + c kprev, kout = f(xs) except q''. ``kprev``
-    and ``kout`` are field ids (k0..k3). The leader's state at this stage is row
-    ``2 (step - block) + (0, 1, 1, 2)[stage]`` of the exact states on the half-step grid
-    (``chi``, refilled per block).
+    and ``kout`` are field ids (k0..k3).
 
     The weights: What' = G S^T - lambda What with G = -Gamma r, lambda = Gamma sigma, is
     linear in What, so RK4's stage weights are What_s = A_s What + sum_{t<s} B_st G_t S_t^T
     (:func:`rk4_weight_coefficients`). The control law needs only What_s^T S_s, i.e.
     A_s What^T S_s + sum_t B_st G_t (S_t . S_s): one read of What per stage, and the k's of
-    What (most of the state) are never stored. Writes tau (N, n) for the plant call and
-    e, r, y = What_s^T S_s for recording.
+    What (most of the state) are never stored.
 
-    Agents are independent within a stage: layer 1 reads the neighbours' stage state,
-    never their derivatives.
+    Agents are independent within a stage: layer 1 reads the neighbours' stage state xs,
+    written before the agent loop, never their derivatives.
     """
-    N, n, P = iw[I_N], iw[I_n], iw[I_P]
+    N, n = iw[I_N], iw[I_n]
     m = 2 * n
-    par = _f(fw, iw, F_PAR)
-    h = par[P_H]
+    h = _f(fw, iw, F_PAR)[P_H]
     c = 0.0 if stage == 0 else (h if stage == 3 else 0.5 * h)
     odq, och = N * n, 2 * N * n
-    oA = och + N * m
-    oW = oA + N * m * m
-    oxs, oko = iw[I_FOFF + F_XS], iw[I_FOFF + kout]
+    oW = och + N * m + N * m * m
     x, xs, kp, ko = _f(fw, iw, F_X), _f(fw, iw, F_XS), _f(fw, iw, kprev), _f(fw, iw, kout)
     if c != 0.0:
         for k in range(oW):
@@ -199,6 +200,24 @@ def _rhs(fw, iw, stage, step, kprev, kout):
             xs[k] = x[k]
     for k in range(N * n):
         ko[k] = xs[odq + k]
+    for i in range(N):
+        _agent(fw, iw, stage, step, kout, i)
+    dxhat = _f(fw, iw, F_DX)
+    for k in range(N * m):
+        dxhat[k] = ko[och + k]
+
+
+@njit(cache=True, fastmath={"reassoc"}, inline="always")
+def _agent(fw, iw, stage, step, kout, i):
+    """Layer 1 and layer 2 of agent i at the stage state xs: writes its rows of kout
+    (chihat', Ahat'), S_stage, G_stage, tau, e, r and y = What_s^T S_s."""
+    N, n, P = iw[I_N], iw[I_n], iw[I_P]
+    m = 2 * n
+    odq, och = N * n, 2 * N * n
+    oA = och + N * m
+    oW = oA + N * m * m
+    oxs, oko = iw[I_FOFF + F_XS], iw[I_FOFF + kout]
+    par = _f(fw, iw, F_PAR)
     q = _at(fw, oxs, (N, n))
     dq = _at(fw, oxs + odq, (N, n))
     chihat = _at(fw, oxs + och, (N, m))
@@ -206,6 +225,8 @@ def _rhs(fw, iw, stage, step, kprev, kout):
     W = _at(fw, iw[I_FOFF + F_X] + oW, (N, n, P))
     kchi = _at(fw, oko + och, (N, m))
     kA = _at(fw, oko + oA, (N, m, m))
+    # The leader's state at this stage: row 2 (step - block) + (0, 1, 1, 2)[stage] of the
+    # exact states on the half-step grid (refilled per block).
     row = 2 * (step - iw[I_BLOCK]) + (stage + 1) // 2
     chi0 = _at(fw, iw[I_FOFF + F_CHI] + row * m, (m,))
     A0 = _at(fw, iw[I_FOFF + F_A0], (m, m))
@@ -213,9 +234,6 @@ def _rhs(fw, iw, stage, step, kprev, kout):
     inv_eta2 = _f(fw, iw, F_IETA)
     centers = _at(fw, iw[I_FOFF + F_CENT], (N, iw[I_PMAX], m))
     active = _i(iw, J_ACT)
-    in_ptr, in_src, in_w = _i(iw, J_PTR), _i(iw, J_SRC), _f(fw, iw, F_INW)
-    K = _f(fw, iw, F_K)
-    z = _f(fw, iw, F_Z)
     S_all = _at(fw, iw[I_FOFF + F_S], (4, N, P))
     G_all = _at(fw, iw[I_FOFF + F_G], (4, N, n))
     S, G = S_all[stage], G_all[stage]
@@ -224,33 +242,28 @@ def _rhs(fw, iw, stage, step, kprev, kout):
     e = _at(fw, iw[I_FOFF + F_E], (N, n))
     r = _at(fw, iw[I_FOFF + F_R], (N, n))
     y = _at(fw, iw[I_FOFF + F_Y], (N, n))
-    kind = iw[I_KIND]
+    K = _f(fw, iw, F_K)
+    scratch = _at(fw, iw[I_FOFF + F_Z] + i * (m + 4), (m + 4,))  # this agent's own
+    z, D = scratch[:m], scratch[m:]
+    Pi = active[i]
+    agent_estimator(i, chihat, Ahat, chi0, A0, _i(iw, J_PTR), _i(iw, J_SRC),
+                    _f(fw, iw, F_INW), par[P_BETA1], par[P_BETA2], kchi, kA)
+    agent_features(i, q, dq, iw[I_KIND], grid, inv_eta2, centers, active, par[P_CUTOFF2], S,
+                   z)
+    agent_errors(i, q, dq, chihat, kchi, par[P_LAM], iw[I_XHAT2] != 0, e, r)
     adapt = iw[I_ADAPT] != 0
-    use_xhat2 = iw[I_XHAT2] != 0
-    beta1, beta2, cutoff2 = par[P_BETA1], par[P_BETA2], par[P_CUTOFF2]
-    lam, Gamma = par[P_LAM], par[P_GAMMA]
+    if adapt:
+        for t in range(stage):
+            D[t] = rk[stage, 1 + t] * dot(S_all[t, i], S[i], Pi)
     A_s = rk[stage, 0]
-    D = _f(fw, iw, F_Z)[m : m + 4]
-    for i in range(N):
-        Pi = active[i]
-        agent_estimator(i, chihat, Ahat, chi0, A0, in_ptr, in_src, in_w, beta1, beta2, kchi,
-                        kA)
-        agent_features(i, q, dq, kind, grid, inv_eta2, centers, active, cutoff2, S, z)
-        agent_errors(i, q, dq, chihat, kchi, lam, use_xhat2, e, r)
+    for j in range(n):
+        acc = A_s * dot(W[i, j], S[i], Pi)
         if adapt:
             for t in range(stage):
-                D[t] = rk[stage, 1 + t] * dot(S_all[t, i], S[i], Pi)
-        for j in range(n):
-            acc = A_s * dot(W[i, j], S[i], Pi)
-            if adapt:
-                for t in range(stage):
-                    acc += D[t] * G_all[t, i, j]
-                G[i, j] = -Gamma * r[i, j]
-            y[i, j] = acc
-            tau[i, j] = acc - K[j] * r[i, j]
-    dxhat = _f(fw, iw, F_DX)
-    for k in range(N * m):
-        dxhat[k] = ko[och + k]
+                acc += D[t] * G_all[t, i, j]
+            G[i, j] = -par[P_GAMMA] * r[i, j]
+        y[i, j] = acc
+        tau[i, j] = acc - K[j] * r[i, j]
 
 
 @njit(cache=True, fastmath={"reassoc"})
@@ -590,7 +603,7 @@ class ClosedLoop:
             "tau": N * n, "S": 4 * N * P, "G": 4 * N * n,
             "rk": rk4_weight_coefficients(dt, g.Gamma * g.sigma if self.adapt else 0.0),
             "e": N * n, "r": N * n, "y": N * n, "dxhat": N * m,
-            "d2xhat": N * m, "z": m + 4, "par": par,
+            "d2xhat": N * m, "z": N * (m + 4), "par": par,
             "K": np.broadcast_to(np.asarray(g.K, dtype=float), (n,)),
             "A0": self.leader.A0, "chi": (2 * LEADER_BLOCK + 1) * m, "grid": grid,
             "inv_eta2": net.inv_eta2, "inv_scale2": inv_scale2, "centers": self.centers,
@@ -612,13 +625,7 @@ class ClosedLoop:
         # The plant sees the stage state xs (q, q' are its first blocks) and the stage's tau.
         xq, xdq, tau = fv["xs"][: N * n], fv["xs"][N * n : 2 * N * n], fv["tau"]
         status, message = "completed", ""
-        plant = self.plant
-        # The plant call: one merged ABA when one model holds every arm (no continuous
-        # joints), else per merged group.
-        single = plant.single_call()
-        if single is not None:
-            aba, model, data, conv = single
-        accel = plant.acceleration
+        accel = self.plant.bind(xq, xdq, tau)  # the plant: q'' at the stage state
         kernel = stage_kernel
         acc = np.zeros(N * n)
         block_start, block_rows = 0, 0
@@ -649,22 +656,13 @@ class ClosedLoop:
                     break
             if step == steps:
                 break
-            if single is not None:
-                acc = aba(model, data, xq, xdq, tau, *conv)
-                kernel(fw, iw, acc, 1, step)
-                acc = aba(model, data, xq, xdq, tau, *conv)
-                kernel(fw, iw, acc, 2, step)
-                acc = aba(model, data, xq, xdq, tau, *conv)
-                kernel(fw, iw, acc, 3, step)
-                acc = aba(model, data, xq, xdq, tau, *conv)
-            else:
-                acc = accel(xq, xdq, tau)
-                kernel(fw, iw, acc, 1, step)
-                acc = accel(xq, xdq, tau)
-                kernel(fw, iw, acc, 2, step)
-                acc = accel(xq, xdq, tau)
-                kernel(fw, iw, acc, 3, step)
-                acc = accel(xq, xdq, tau)
+            acc = accel()
+            kernel(fw, iw, acc, 1, step)
+            acc = accel()
+            kernel(fw, iw, acc, 2, step)
+            acc = accel()
+            kernel(fw, iw, acc, 3, step)
+            acc = accel()
 
         wall = time.perf_counter() - started
         k_rec, n_window = int(iw[I_K_REC]), int(iw[I_N_WIN])

@@ -26,11 +26,8 @@ def test_control_law_matches_equations():
         active = np.full(N, P)
         network_features(q, dq, 0, net.grid, net.inv_eta2, np.zeros((N, 1, 2 * n)), active,
                          0.0, S)
-        # The stage weights are W + c Wk; split W in two to check that too.
-        Wk = rng.normal(size=W.shape)
-        control_law(q, dq, chihat, dchihat, W - 0.25 * Wk, Wk, 0.25, S, active, lam, K,
-                    Gamma, sigma, True, use_xhat2, out["tau"], dW, out["e"], out["r"],
-                    out["y"])
+        control_law(q, dq, chihat, dchihat, W, S, active, lam, K, Gamma, sigma, True,
+                    use_xhat2, out["tau"], dW, out["e"], out["r"], out["y"])
         for i in range(N):
             s = gaussian_features(np.r_[q[i], dq[i]], net.centers(), net.eta)
             e = q[i] - chihat[i, :n]
@@ -54,7 +51,6 @@ def test_frozen_weights_do_not_adapt():
     network_features(np.zeros((1, 1)), np.zeros((1, 1)), 0, net.grid, net.inv_eta2,
                      np.zeros((1, 1, 2)), active, 0.0, S)
     control_law(np.zeros((1, 1)), np.zeros((1, 1)), np.zeros((1, 2)), np.zeros((1, 2)), W,
-                np.zeros_like(W), 0.0, S, active, 2.0, np.array([10.0]), 10.0, 1e-3, False,
-                False, tau, dW, e, r, y)
+                S, active, 2.0, np.array([10.0]), 10.0, 1e-3, False, False, tau, dW, e, r, y)
     assert np.all(dW == 0)
     assert tau[0, 0] == pytest.approx(S.sum(), rel=1e-14)
