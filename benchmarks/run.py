@@ -1,10 +1,11 @@
 """Benchmark suite: wall time, us per RK4 step, peak memory and an accuracy check per case.
 
-    python benchmarks/run.py                 # everything (about 5 minutes on 2 cores)
+    python benchmarks/run.py                 # everything (about 3 minutes on 2 cores)
     python benchmarks/run.py --quick         # shorter runs, for a smoke test
     python benchmarks/run.py --json out.json
 
-Every case runs in its own subprocess, so its peak resident memory is its own. Speed
+Every case runs in its own subprocess, so its peak resident memory is its own; "state"
+is the simulator's own memory for the state and per-step buffers, records apart. Speed
 figures are also given as ratios against the plain reference implementation
 (:mod:`cdl_el.reference`) measured in the same session. Cases:
 
@@ -98,7 +99,8 @@ def _simulate(raw: dict, evaluate: bool = True) -> tuple[dict, object, object]:
     wall = time.perf_counter() - t0
     out = {"wall_s": wall, "sim_s": t_sim, "steps": res.steps,
            "us_per_step": 1e6 * t_sim / res.steps, "status": res.status,
-           "peak_rss_mb": _rss_mb(), "rss_before_run_mb": rss0, "agents": scn.N, "dof": scn.n}
+           "peak_rss_mb": _rss_mb(), "rss_before_run_mb": rss0, "agents": scn.N, "dof": scn.n,
+           "state_mb": res.extra["state_bytes"] / 2**20}
     return out, res, ev
 
 
@@ -179,11 +181,11 @@ def exponent(rows: list[dict], key: str, lo: int = 20) -> float:
 
 def table(rows: list[dict], ref_us: float | None) -> str:
     head = ("| case | agents x DOF | simulated [s] | wall [s] | us/step | x faster than "
-            "reference | peak RSS [MB] | accuracy |")
-    lines = [head, "|" + "---|" * 8]
+            "reference | peak RSS [MB] | state [MB] | accuracy |")
+    lines = [head, "|" + "---|" * 9]
     for r in rows:
         if "error" in r:
-            lines.append(f"| {r['name']} | error: {r['error']} |||||||")
+            lines.append(f"| {r['name']} | error: {r['error']} ||||||||")
             continue
         acc = []
         for key, label, fmt in (
@@ -191,6 +193,7 @@ def table(rows: list[dict], ref_us: float | None) -> str:
             ("learned_H_relative_rms_max", "learned H", ".2%"),
             ("max_abs_q_diff_vs_dt1e-3", "max dq vs dt=1e-3", ".1e"),
             ("tracking_error_max_late", "max e late", ".3f"),
+            ("estimator_error_final", "estimator error at end", ".1e"),
             ("tracking_error_max_last_5s", "max e last 5 s", ".4f"),
             ("active_neurons_max", "neurons", "d"),
         ):
@@ -199,12 +202,13 @@ def table(rows: list[dict], ref_us: float | None) -> str:
         if "max_abs_q_diff_vs_dt1e-3" in r:
             acc = [a.replace("max dq", "max |q-q_ref|") for a in acc]
         # A ratio only where the reference ran the same scenario (the paper's).
+        workspace = f"{r['state_mb']:.2f}" if "state_mb" in r else "-"
         ratio = (f"{ref_us / r['us_per_step']:.0f}x"
                  if ref_us is not None and r["name"].startswith("paper") else "-")
         lines.append(
             f"| {r['name']} | {r['agents']} x {r['dof']} | {r['duration']:g} | "
             f"{r['wall_s']:.2f} | {r['us_per_step']:.1f} | {ratio} | {r['peak_rss_mb']:.0f} | "
-            f"{'; '.join(acc)} |")
+            f"{workspace} | {'; '.join(acc)} |")
     return "\n".join(lines)
 
 
@@ -238,8 +242,10 @@ def main() -> None:
     if len([r for r in agent_rows if r["agents"] >= 20]) >= 2:
         summary["agents_exponent_us_per_step"] = exponent(rows, "us_per_step")
         summary["agents_exponent_peak_rss"] = exponent(rows, "peak_rss_mb")
+        summary["agents_exponent_state_memory"] = exponent(rows, "state_mb")
     print(table(rows, ref_us))
-    for key in ("agents_exponent_us_per_step", "agents_exponent_peak_rss"):
+    for key in ("agents_exponent_us_per_step", "agents_exponent_peak_rss",
+                "agents_exponent_state_memory"):
         if key in summary:
             print(f"{key} (N = 20..500): {summary[key]:.3f}")
     print(json.dumps(summary, indent=1))

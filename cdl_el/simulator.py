@@ -6,17 +6,18 @@ State of the whole network, one flat vector:
 
 The hot loop per RK4 step is eight calls: four Pinocchio ABA calls on a merged model (the
 plant's q'' for every agent at once) and four calls of one compiled kernel
-(:func:`stage_kernel`) that evaluates layer 1 and layer 2 of every agent at the stage state.
+(:func:`cdl_el.kernels.stage_kernel`) that evaluates layer 1 and layer 2 of every agent at
+the stage state.
 The kernel's first call in a step also completes the previous step, records every
 ``record_every`` steps (with the divergence check and the running sum of What over the
 learning window) and allocates centres of a trajectory network. The leader enters only
 through its exact state chi0(t) at the stage times, precomputed per block of steps.
 
-The weights, most of the state, are integrated by the same RK4 in closed form (their ODE is
-linear in What, :func:`rk4_weight_coefficients`): one read of What per stage and one update
-per step, instead of four stored stage derivatives. ``tests/test_reference.py`` proves the
-result equals the plain implementation (:mod:`cdl_el.reference`). The true H is evaluated
-after the run.
+The weights, most of the state, are integrated by the same RK4 in closed form (their ODE
+is linear in What, :func:`cdl_el.kernels.rk4_weight_coefficients`): one read of What per
+stage and one update per step, instead of four stored stage derivatives.
+``tests/test_reference.py`` proves the result equals the plain implementation
+(:mod:`cdl_el.reference`). The true H is evaluated after the run.
 """
 
 from __future__ import annotations
@@ -26,21 +27,16 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
-from numba import carray, njit, types
-from numba.extending import intrinsic
 from numpy.typing import NDArray
 
-from .controller import agent_errors, agent_features, dot
-from .estimator import agent_estimator, estimator_second_derivative
+from . import kernels as kn
 from .graph import Graph
 from .leader import Leader
 from .plant import Plant
-from .rbf import LatticeRBF, TrajectoryRBF, allocate_centres
+from .rbf import LatticeRBF, TrajectoryRBF
 
 #: Steps per precomputed block of leader states.
 LEADER_BLOCK = 2048
-#: Steps between allocation checks of a trajectory network (10 ms at dt = 1e-3).
-ALLOCATE_EVERY = 10
 
 
 @dataclass(frozen=True)
@@ -91,403 +87,6 @@ class SimulationResult:
     wall_time: float = 0.0
     steps: int = 0
     extra: dict = field(default_factory=dict)
-
-
-# --- the workspace -------------------------------------------------------------------------
-# Every array the hot loop touches lives in one float64 buffer fw or one int64 buffer iw, at
-# offsets stored in iw. A compiled call then unboxes three arrays instead of twenty-five:
-# numba's argument dispatch costs about 0.1 us per array, as much as the arithmetic of a
-# whole stage of the paper's network. The field ids are compile-time constants in the kernel.
-_FLOAT_FIELDS = (
-    "x", "k0", "k1", "k2", "k3", "xs", "tau", "S", "G", "rk", "e", "r", "y", "dxhat",
-    "d2xhat", "z",
-    "par", "K", "A0", "chi", "grid", "inv_eta2", "inv_scale2", "centers", "in_w", "W_sum",
-    "rec_q", "rec_dq", "rec_tau", "rec_e", "rec_r", "rec_H_nn", "rec_dqr", "rec_ddqr",
-    "rec_xhat1", "rec_W_norm", "rec_chi_error", "rec_A_error",
-)
-_INT_FIELDS = ("in_ptr", "in_src", "active")
-(F_X, F_K0, F_K1, F_K2, F_K3, F_XS, F_TAU, F_S, F_G, F_RK, F_E, F_R, F_Y, F_DX, F_D2X, F_Z,
- F_PAR, F_K, F_A0, F_CHI, F_GRID, F_IETA, F_ISCALE, F_CENT, F_INW, F_WSUM, F_RQ, F_RDQ,
- F_RTAU, F_RE, F_RR, F_RH, F_RDQR, F_RDDQR, F_RXH, F_RWN, F_RCHI, F_RA) = range(len(_FLOAT_FIELDS))
-J_PTR, J_SRC, J_ACT = range(len(_INT_FIELDS))
-# Integer scalars at the head of iw; the kernel itself advances K_REC and N_WIN.
-(I_N, I_n, I_P, I_ADAPT, I_XHAT2, I_KIND, I_REC_EVERY, I_GROW, I_BLOCK, I_K_REC, I_N_WIN,
- I_N_REC, I_PMAX, I_NODES, I_EDGES) = range(15)
-# Then the offsets of the float fields (one more: the end of the last field), and of the
-# int fields, which follow in iw.
-I_FOFF = 16
-I_IOFF = I_FOFF + len(_FLOAT_FIELDS) + 1
-I_HEAD = I_IOFF + len(_INT_FIELDS) + 1
-# Float scalars of the "par" field.
-(P_H, P_BETA1, P_BETA2, P_LAM, P_GAMMA, P_SIGMA, P_CUTOFF2, P_WIN_LO, P_WIN_HI, P_BOUND,
- P_SPACING2) = range(11)
-N_PAR = 11
-#: Codes returned by a stage-0 call.
-STEPPED, RECORDED, DIVERGED = 0, 1, 2
-
-
-@intrinsic
-def _address_to_pointer(typingctx, address):
-    """(int address) -> float64*, so that :func:`numba.carray` can wrap a block of fw."""
-    sig = types.CPointer(types.float64)(types.intp)
-
-    def codegen(context, builder, signature, args):
-        return builder.inttoptr(args[0], context.get_value_type(signature.return_type))
-
-    return sig, codegen
-
-
-@intrinsic
-def _address_to_int_pointer(typingctx, address):
-    sig = types.CPointer(types.int64)(types.intp)
-
-    def codegen(context, builder, signature, args):
-        return builder.inttoptr(args[0], context.get_value_type(signature.return_type))
-
-    return sig, codegen
-
-
-# Views of fw and iw for the kernels. numba.carray views carry no reference count: a slice or
-# reshape of fw would cost an atomic incref/decref pair (and a reshape a C call) each, and a
-# stage creates dozens of views. They are valid while fw and iw are, i.e. within one call.
-@njit(cache=True)
-def _at(fw, offset, shape):
-    """fw[offset : offset + prod(shape)] as a C-ordered array of ``shape``."""
-    return carray(_address_to_pointer(fw.ctypes.data + 8 * offset), shape)
-
-
-@njit(cache=True)
-def _f(fw, iw, field):
-    """Field ``field`` of fw, flat (its extent ends at the next field's offset)."""
-    o = iw[I_FOFF + field]
-    return _at(fw, o, (iw[I_FOFF + field + 1] - o,))
-
-
-@njit(cache=True)
-def _i(iw, field):
-    o = iw[I_IOFF + field]
-    return carray(_address_to_int_pointer(iw.ctypes.data + 8 * o), (iw[I_IOFF + field + 1] - o,))
-
-
-@njit(cache=True, fastmath={"reassoc"})
-def _rhs(fw, iw, stage, step, kprev, kout):
-    """One RK4 stage without the plant, for every agent.
-
-    The state except the weights: xs = x + c kprev, kout = f(xs) except q''. ``kprev``
-    and ``kout`` are field ids (k0..k3).
-
-    The weights: What' = G S^T - lambda What with G = -Gamma r, lambda = Gamma sigma, is
-    linear in What, so RK4's stage weights are What_s = A_s What + sum_{t<s} B_st G_t S_t^T
-    (:func:`rk4_weight_coefficients`). The control law needs only What_s^T S_s, i.e.
-    A_s What^T S_s + sum_t B_st G_t (S_t . S_s): one read of What per stage, and the k's of
-    What (most of the state) are never stored.
-
-    Agents are independent within a stage: layer 1 reads the neighbours' stage state xs,
-    written before the agent loop, never their derivatives.
-    """
-    N, n = iw[I_N], iw[I_n]
-    m = 2 * n
-    h = _f(fw, iw, F_PAR)[P_H]
-    c = 0.0 if stage == 0 else (h if stage == 3 else 0.5 * h)
-    odq, och = N * n, 2 * N * n
-    oW = och + N * m + N * m * m
-    x, xs, kp, ko = _f(fw, iw, F_X), _f(fw, iw, F_XS), _f(fw, iw, kprev), _f(fw, iw, kout)
-    if c != 0.0:
-        for k in range(oW):
-            xs[k] = x[k] + c * kp[k]
-    else:
-        for k in range(oW):
-            xs[k] = x[k]
-    for k in range(N * n):
-        ko[k] = xs[odq + k]
-    for i in range(N):
-        _agent(fw, iw, stage, step, kout, i)
-    dxhat = _f(fw, iw, F_DX)
-    for k in range(N * m):
-        dxhat[k] = ko[och + k]
-
-
-@njit(cache=True, fastmath={"reassoc"}, inline="always")
-def _agent(fw, iw, stage, step, kout, i):
-    """Layer 1 and layer 2 of agent i at the stage state xs: writes its rows of kout
-    (chihat', Ahat'), S_stage, G_stage, tau, e, r and y = What_s^T S_s."""
-    N, n, P = iw[I_N], iw[I_n], iw[I_P]
-    m = 2 * n
-    odq, och = N * n, 2 * N * n
-    oA = och + N * m
-    oW = oA + N * m * m
-    oxs, oko = iw[I_FOFF + F_XS], iw[I_FOFF + kout]
-    par = _f(fw, iw, F_PAR)
-    q = _at(fw, oxs, (N, n))
-    dq = _at(fw, oxs + odq, (N, n))
-    chihat = _at(fw, oxs + och, (N, m))
-    Ahat = _at(fw, oxs + oA, (N, m, m))
-    W = _at(fw, iw[I_FOFF + F_X] + oW, (N, n, P))
-    kchi = _at(fw, oko + och, (N, m))
-    kA = _at(fw, oko + oA, (N, m, m))
-    # The leader's state at this stage: row 2 (step - block) + (0, 1, 1, 2)[stage] of the
-    # exact states on the half-step grid (refilled per block).
-    row = 2 * (step - iw[I_BLOCK]) + (stage + 1) // 2
-    chi0 = _at(fw, iw[I_FOFF + F_CHI] + row * m, (m,))
-    A0 = _at(fw, iw[I_FOFF + F_A0], (m, m))
-    grid = _at(fw, iw[I_FOFF + F_GRID], (m, iw[I_NODES]))
-    inv_eta2 = _f(fw, iw, F_IETA)
-    centers = _at(fw, iw[I_FOFF + F_CENT], (N, iw[I_PMAX], m))
-    active = _i(iw, J_ACT)
-    S_all = _at(fw, iw[I_FOFF + F_S], (4, N, P))
-    G_all = _at(fw, iw[I_FOFF + F_G], (4, N, n))
-    S, G = S_all[stage], G_all[stage]
-    rk = _at(fw, iw[I_FOFF + F_RK], (4, 6))
-    tau = _at(fw, iw[I_FOFF + F_TAU], (N, n))
-    e = _at(fw, iw[I_FOFF + F_E], (N, n))
-    r = _at(fw, iw[I_FOFF + F_R], (N, n))
-    y = _at(fw, iw[I_FOFF + F_Y], (N, n))
-    K = _f(fw, iw, F_K)
-    scratch = _at(fw, iw[I_FOFF + F_Z] + i * (m + 4), (m + 4,))  # this agent's own
-    z, D = scratch[:m], scratch[m:]
-    Pi = active[i]
-    agent_estimator(i, chihat, Ahat, chi0, A0, _i(iw, J_PTR), _i(iw, J_SRC),
-                    _f(fw, iw, F_INW), par[P_BETA1], par[P_BETA2], kchi, kA)
-    agent_features(i, q, dq, iw[I_KIND], grid, inv_eta2, centers, active, par[P_CUTOFF2], S,
-                   z)
-    agent_errors(i, q, dq, chihat, kchi, par[P_LAM], iw[I_XHAT2] != 0, e, r)
-    adapt = iw[I_ADAPT] != 0
-    if adapt:
-        for t in range(stage):
-            D[t] = rk[stage, 1 + t] * dot(S_all[t, i], S[i], Pi)
-    A_s = rk[stage, 0]
-    for j in range(n):
-        acc = A_s * dot(W[i, j], S[i], Pi)
-        if adapt:
-            for t in range(stage):
-                acc += D[t] * G_all[t, i, j]
-            G[i, j] = -par[P_GAMMA] * r[i, j]
-        y[i, j] = acc
-        tau[i, j] = acc - K[j] * r[i, j]
-
-
-@njit(cache=True, fastmath={"reassoc"})
-def _advance_weights(fw, iw):
-    """What <- A_end What + sum_t C_t G_t S_t^T: RK4's weight update (see :func:`_rhs`)."""
-    N, n, P = iw[I_N], iw[I_n], iw[I_P]
-    m = 2 * n
-    oW = 2 * N * n + N * m + N * m * m
-    W = _at(fw, iw[I_FOFF + F_X] + oW, (N, n, P))
-    S_all = _at(fw, iw[I_FOFF + F_S], (4, N, P))
-    G_all = _at(fw, iw[I_FOFF + F_G], (4, N, n))
-    rk = _at(fw, iw[I_FOFF + F_RK], (4, 6))
-    a = rk[0, 5]
-    active = _i(iw, J_ACT)
-    for i in range(N):
-        Pi = active[i]
-        s0, s1, s2, s3 = S_all[0, i], S_all[1, i], S_all[2, i], S_all[3, i]
-        for j in range(n):
-            g0 = rk[1, 5] * G_all[0, i, j]
-            g1 = rk[2, 5] * G_all[1, i, j]
-            g2 = rk[3, 5] * G_all[2, i, j]
-            g3 = rk[3, 4] * G_all[3, i, j]
-            w = W[i, j]
-            for p in range(Pi):
-                w[p] = a * w[p] + (g0 * s0[p] + g1 * s1[p]) + (g2 * s2[p] + g3 * s3[p])
-
-
-def rk4_weight_coefficients(h: float, lam: float) -> NDArray:
-    """Classical RK4 applied to W' = F(t) - lam W, written in terms of W and the F_t.
-
-    With k_s = F_s - lam (W + c_s k_{s-1}), c = (0, h/2, h/2, h), every k_s is
-    u_s W + sum_t V_st F_t, so
-
-        stage weights  W_s   = A_s W + sum_{t<s} B_st F_t,
-        next step      W_new = A_end W + sum_t C_t F_t.
-
-    Returns a (4, 6) table: row s holds A_s, B_s0..B_s2 in columns 0-3; the free slots
-    hold A_end (row 0, column 5), C_0..C_2 (rows 1-3, column 5) and C_3 (row 3, column 4).
-    Identical to RK4 on the full state up to rounding (``tests/test_reference.py``).
-    """
-    c = (0.0, 0.5 * h, 0.5 * h, h)
-    b = np.array([1.0, 2.0, 2.0, 1.0]) * (h / 6.0)
-    u = np.zeros(4)
-    V = np.zeros((4, 4))
-    table = np.zeros((4, 6))
-    for s in range(4):
-        u_prev = u[s - 1] if s else 0.0
-        V_prev = V[s - 1] if s else np.zeros(4)
-        table[s, 0] = 1.0 + c[s] * u_prev
-        table[s, 1:4] = (c[s] * V_prev)[:3]
-        u[s] = -lam - lam * c[s] * u_prev
-        V[s] = -lam * c[s] * V_prev
-        V[s, s] = 1.0
-    C = b @ V
-    table[0, 5] = 1.0 + b @ u
-    table[1, 5], table[2, 5], table[3, 5] = C[0], C[1], C[2]
-    table[3, 4] = C[3]
-    return table
-
-
-@njit(cache=True)
-def _record(fw, iw, step) -> bool:
-    """Record the signals at x (stage 0 just ran there); False if the state diverged.
-
-    Also adds What to the learning window's running sum when t = step h lies in it.
-    """
-    N, n, P = iw[I_N], iw[I_n], iw[I_P]
-    m = 2 * n
-    par = _f(fw, iw, F_PAR)
-    x = _f(fw, iw, F_X)
-    ox = iw[I_FOFF + F_X]
-    oA = 2 * N * n + N * m
-    oW = oA + N * m * m
-    bound = par[P_BOUND]
-    for k in range(x.size):
-        if not np.isfinite(x[k]):
-            return False
-    for k in range(2 * N * n):
-        if abs(x[k]) > bound:
-            return False
-    kr = iw[I_K_REC]
-    dq = _at(fw, ox + N * n, (N, n))
-    chihat = _at(fw, ox + 2 * N * n, (N, m))
-    Ahat = _at(fw, ox + oA, (N, m, m))
-    W = _at(fw, ox + oW, (N, n, P))
-    dxhat = _at(fw, iw[I_FOFF + F_DX], (N, m))
-    d2xhat = _at(fw, iw[I_FOFF + F_D2X], (N, m))
-    e = _at(fw, iw[I_FOFF + F_E], (N, n))
-    row = 2 * (step - iw[I_BLOCK])
-    chi0 = _at(fw, iw[I_FOFF + F_CHI] + row * m, (m,))
-    A0 = _at(fw, iw[I_FOFF + F_A0], (m, m))
-    lam = par[P_LAM]
-    if iw[I_XHAT2] == 0:
-        dchi0 = _f(fw, iw, F_Z)[:m]
-        for a in range(m):
-            s = 0.0
-            for b in range(m):
-                s += A0[a, b] * chi0[b]
-            dchi0[a] = s
-        kA = _at(fw, iw[I_FOFF + F_K0] + oA, (N, m, m))
-        estimator_second_derivative(chihat, Ahat, dxhat, kA, dchi0, _i(iw, J_PTR),
-                                    _i(iw, J_SRC), _f(fw, iw, F_INW), par[P_BETA1], d2xhat)
-    size = N * n
-    lo = kr * size
-    for dst_id, src_id in ((F_RQ, F_X), (F_RTAU, F_TAU), (F_RE, F_E), (F_RR, F_R), (F_RH, F_Y)):
-        dst, s_ = _f(fw, iw, dst_id), _f(fw, iw, src_id)
-        for k in range(size):
-            dst[lo + k] = s_[k]
-    rdq = _f(fw, iw, F_RDQ)
-    for k in range(size):
-        rdq[lo + k] = x[size + k]
-    rdqr = _at(fw, iw[I_FOFF + F_RDQR] + lo, (N, n))
-    rddqr = _at(fw, iw[I_FOFF + F_RDDQR] + lo, (N, n))
-    rxh = _at(fw, iw[I_FOFF + F_RXH] + lo, (N, n))
-    rwn = _at(fw, iw[I_FOFF + F_RWN] + lo, (N, n))
-    rchi = _at(fw, iw[I_FOFF + F_RCHI] + kr * N, (N,))
-    rA = _at(fw, iw[I_FOFF + F_RA] + kr * N, (N,))
-    for i in range(N):
-        for j in range(n):
-            if iw[I_XHAT2] != 0:
-                v, dv = chihat[i, n + j], dxhat[i, n + j]
-            else:
-                v, dv = dxhat[i, j], d2xhat[i, j]
-            rdqr[i, j] = v - lam * e[i, j]
-            # qr'' = d/dt(v) - lambda e', with e' = q' - d/dt xhat_i1 in both variants.
-            rddqr[i, j] = dv - lam * (dq[i, j] - dxhat[i, j])
-            rxh[i, j] = chihat[i, j]
-            s = 0.0
-            for p in range(P):
-                s += W[i, j, p] * W[i, j, p]
-            rwn[i, j] = np.sqrt(s)
-        s = 0.0
-        for a in range(m):
-            s += (chihat[i, a] - chi0[a]) ** 2
-        rchi[i] = np.sqrt(s)
-        s = 0.0
-        for a in range(m):
-            for b in range(m):
-                s += (Ahat[i, a, b] - A0[a, b]) ** 2
-        rA[i] = np.sqrt(s)
-    t = step * par[P_H]
-    if par[P_WIN_LO] - 1e-9 <= t <= par[P_WIN_HI] + 1e-9:
-        W_sum = _f(fw, iw, F_WSUM)
-        for k in range(W_sum.size):
-            W_sum[k] += x[oW + k]
-        iw[I_N_WIN] += 1
-    iw[I_K_REC] = kr + 1
-    return True
-
-
-@njit(cache=True)
-def stage_kernel(fw, iw, acc, stage, step) -> int:
-    """Everything one RK4 stage needs besides the plant, for every agent.
-
-    ``acc`` is the plant's q'' at the previous stage (stage 0: at the previous step's last
-    stage), which completes that stage's derivative. Stage 0 also finishes the previous
-    step (x <- x + h/6 (k0 + 2 k1 + 2 k2 + k3), the weights by :func:`_advance_weights`),
-    allocates centres of a trajectory network,
-    and records every ``record_every`` steps. Returns RECORDED, DIVERGED or STEPPED.
-    """
-    N, n = iw[I_N], iw[I_n]
-    lo = N * n
-    if stage == 0:
-        if step > 0:
-            k3 = _f(fw, iw, F_K3)
-            for k in range(lo):
-                k3[lo + k] = acc[k]
-            x = _f(fw, iw, F_X)
-            k0, k1, k2 = _f(fw, iw, F_K0), _f(fw, iw, F_K1), _f(fw, iw, F_K2)
-            w = _f(fw, iw, F_PAR)[P_H] / 6.0
-            for k in range(k0.size):
-                x[k] += w * (k0[k] + 2.0 * k1[k] + 2.0 * k2[k] + k3[k])
-            if iw[I_ADAPT] != 0:
-                _advance_weights(fw, iw)
-        if iw[I_GROW] != 0 and step % ALLOCATE_EVERY == 0:
-            ox, m = iw[I_FOFF + F_X], 2 * n
-            centers = _at(fw, iw[I_FOFF + F_CENT], (N, iw[I_PMAX], m))
-            allocate_centres(_at(fw, ox, (N, n)), _at(fw, ox + lo, (N, n)), centers,
-                             _i(iw, J_ACT), _f(fw, iw, F_ISCALE), _f(fw, iw, F_PAR)[P_SPACING2],
-                             _f(fw, iw, F_Z)[:m])
-        _rhs(fw, iw, 0, step, F_K3, F_K0)
-        if step % iw[I_REC_EVERY] == 0 and iw[I_K_REC] < iw[I_N_REC]:
-            return RECORDED if _record(fw, iw, step) else DIVERGED
-        return STEPPED
-    kprev = _f(fw, iw, F_K0 + stage - 1)
-    for k in range(lo):
-        kprev[lo + k] = acc[k]
-    _rhs(fw, iw, stage, step, F_K0 + stage - 1, F_K0 + stage)
-    return STEPPED
-
-
-def _workspace(floats: dict, ints: dict) -> tuple[NDArray, NDArray, dict, dict]:
-    """Pack the fields into (fw, iw) and return flat views of each.
-
-    A field's value is its initial content (an array), its size (zeros), or (size, fill).
-    """
-    assert tuple(floats) == _FLOAT_FIELDS and tuple(ints) == _INT_FIELDS
-
-    def sizes(fields):
-        out = []
-        for v in fields.values():
-            if isinstance(v, tuple):
-                out.append(int(v[0]))
-            elif np.ndim(v) == 0:
-                out.append(int(v))
-            else:
-                out.append(int(np.size(v)))
-        return np.concatenate([[0], np.cumsum(out)]).astype(np.int64)
-
-    foff, ioff = sizes(floats), sizes(ints)
-    fw = np.zeros(foff[-1])
-    iw = np.zeros(I_HEAD + ioff[-1], dtype=np.int64)
-    iw[I_FOFF : I_FOFF + foff.size] = foff
-    iw[I_IOFF : I_IOFF + ioff.size] = ioff + I_HEAD
-    fv = {k: fw[foff[j] : foff[j + 1]] for j, k in enumerate(floats)}
-    iv = {k: iw[I_HEAD + ioff[j] : I_HEAD + ioff[j + 1]] for j, k in enumerate(ints)}
-    for k, v in floats.items():
-        if isinstance(v, tuple):
-            fv[k][:] = v[1]
-        elif np.ndim(v) > 0:
-            fv[k][:] = np.asarray(v, dtype=float).ravel()
-    for k, v in ints.items():
-        iv[k][:] = np.asarray(v).ravel()
-    return fw, iw, fv, iv
 
 
 class ClosedLoop:
@@ -585,48 +184,20 @@ class ClosedLoop:
         if window is None:
             window = (duration * 2.0 / 3.0, duration)
         n_rec = steps // record_every + 1
-        kind = 0 if net.kind == "lattice" else 1
-        if kind == 0:
-            grid, spacing2, inv_scale2 = net.grid, 0.0, np.ones(m)
-        else:
-            grid, spacing2, inv_scale2 = np.zeros((m, 1)), net.spacing**2, net.inv_scale2
-        par = np.zeros(N_PAR)
-        par[[P_H, P_BETA1, P_BETA2, P_LAM, P_GAMMA, P_SIGMA, P_CUTOFF2, P_WIN_LO, P_WIN_HI,
-             P_BOUND, P_SPACING2]] = (
-            dt, g.beta1, g.beta2, g.lam, g.Gamma, g.sigma, net.cutoff**2 if kind else 0.0,
-            window[0], window[1], divergence_bound, spacing2)
-        oW = int(self.offsets[4])
-        rec = n_rec * N * n
-        nan = np.nan
-        floats = {
-            "x": self.x0, "k0": oW, "k1": oW, "k2": oW, "k3": oW, "xs": oW,
-            "tau": N * n, "S": 4 * N * P, "G": 4 * N * n,
-            "rk": rk4_weight_coefficients(dt, g.Gamma * g.sigma if self.adapt else 0.0),
-            "e": N * n, "r": N * n, "y": N * n, "dxhat": N * m,
-            "d2xhat": N * m, "z": N * (m + 4), "par": par,
-            "K": np.broadcast_to(np.asarray(g.K, dtype=float), (n,)),
-            "A0": self.leader.A0, "chi": (2 * LEADER_BLOCK + 1) * m, "grid": grid,
-            "inv_eta2": net.inv_eta2, "inv_scale2": inv_scale2, "centers": self.centers,
-            "in_w": graph.in_weight, "W_sum": N * n * P,
-            **{f"rec_{k}": (rec, nan) for k in ("q", "dq", "tau", "e", "r", "H_nn", "dqr",
-                                                 "ddqr", "xhat1", "W_norm")},
-            "rec_chi_error": (n_rec * N, nan), "rec_A_error": (n_rec * N, nan),
-        }
-        ints = {"in_ptr": graph.in_ptr, "in_src": graph.in_src, "active": self.active}
-        fw, iw, fv, iv = _workspace(floats, ints)
-        iw[[I_N, I_n, I_P, I_ADAPT, I_XHAT2, I_KIND, I_REC_EVERY, I_GROW, I_N_REC, I_PMAX,
-           I_NODES, I_EDGES]] = (
-            N, n, P, int(self.adapt), int(g.use_xhat2), kind, record_every,
-            int(kind == 1 and net.allocate and self.adapt), n_rec, self.centers.shape[1],
-            grid.shape[1], graph.in_src.size)
-
+        ws = kn.build_workspace(
+            self.x0, N, n, P, h=dt, gains=g, network=net, graph=graph, A0=self.leader.A0,
+            centers=self.centers, active=self.active, adapt=self.adapt,
+            record_every=record_every, n_rec=n_rec, window=window, bound=divergence_bound,
+            leader_rows=2 * LEADER_BLOCK + 1)
+        fw, iw, fv, iv = ws.fw, ws.iw, ws.floats, ws.ints
+        kind = iw[kn.I_KIND]
         x = fv["x"]
         chi = fv["chi"].reshape(-1, m)
         # The plant sees the stage state xs (q, q' are its first blocks) and the stage's tau.
         xq, xdq, tau = fv["xs"][: N * n], fv["xs"][N * n : 2 * N * n], fv["tau"]
         status, message = "completed", ""
         accel = self.plant.bind(xq, xdq, tau)  # the plant: q'' at the stage state
-        kernel = stage_kernel
+        kernel = kn.stage_kernel
         acc = np.zeros(N * n)
         block_start, block_rows = 0, 0
         started = time.perf_counter()
@@ -636,11 +207,11 @@ class ClosedLoop:
                 block_start = step
                 block_rows = 2 * min(LEADER_BLOCK, steps - step + 1) + 1
                 chi[:block_rows] = self.leader.states_on_grid(step * dt, 0.5 * dt, block_rows)
-                iw[I_BLOCK] = step
+                iw[kn.I_BLOCK] = step
             code = kernel(fw, iw, acc, 0, step)
-            if code != STEPPED:
+            if code != kn.STEPPED:
                 t = step * dt
-                if code == DIVERGED:
+                if code == kn.DIVERGED:
                     bad = self._first_bad_agent(x, divergence_bound)
                     status = "diverged"
                     message = (f"simulation diverged at t = {t:.3f} s, agent {bad}: state "
@@ -665,25 +236,27 @@ class ClosedLoop:
             acc = accel()
 
         wall = time.perf_counter() - started
-        k_rec, n_window = int(iw[I_K_REC]), int(iw[I_N_WIN])
+        k_rec, n_window = int(iw[kn.I_K_REC]), int(iw[kn.I_N_WIN])
         shape = (n_rec, N, n)
-        recs = {k: fv[f"rec_{k}"].reshape(shape)[:k_rec].copy()
-                for k in ("q", "dq", "tau", "e", "r", "H_nn", "dqr", "ddqr", "xhat1",
-                          "W_norm")}
+        # Views into the workspace (no copy: the records are most of its memory).
+        recs = {k: fv[f"rec_{k}"].reshape(shape)[:k_rec] for k in kn.RECORDED_SIGNALS}
         W_view = self._view(x, 4)
         W_sum = fv["W_sum"].reshape(N, n, P)
         active = iv["active"]
         centers = fv["centers"].reshape(self.centers.shape)
         return SimulationResult(
             t=np.arange(k_rec) * (record_every * dt), **recs,
-            chi_error=fv["rec_chi_error"].reshape(n_rec, N)[:k_rec].copy(),
-            A_error=fv["rec_A_error"].reshape(n_rec, N)[:k_rec].copy(),
+            chi_error=fv["rec_chi_error"].reshape(n_rec, N)[:k_rec],
+            A_error=fv["rec_A_error"].reshape(n_rec, N)[:k_rec],
             W_final=W_view.transpose(0, 2, 1).copy(),
             W_bar=(W_sum / n_window).transpose(0, 2, 1).copy() if n_window else None,
             window=(float(window[0]), float(window[1])), window_samples=n_window,
             status=status, message=message, wall_time=wall, steps=step,
             extra={"centers": [centers[i, : active[i]].copy() for i in range(N)]
-                   if kind else None, "active": active.copy()},
+                   if kind else None, "active": active.copy(),
+                   # Memory of the state and per-step buffers (linear in N), records apart.
+                   "state_bytes": int(fw.nbytes + iw.nbytes - sum(
+                       v.nbytes for k, v in fv.items() if k.startswith("rec_")))},
         )
 
     def _first_bad_agent(self, x, bound) -> int:

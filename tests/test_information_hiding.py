@@ -1,4 +1,5 @@
-"""The learner (estimator, RBF network, controller, learned model) never sees the plant."""
+"""The learner (estimator, RBF network, controller, its compiled kernels, learned model)
+never sees the plant."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ from pathlib import Path
 import pytest
 
 PACKAGE = Path(__file__).resolve().parents[1] / "cdl_el"
-LEARNER = ["estimator", "rbf", "controller", "learned"]
+LEARNER = ["estimator", "rbf", "controller", "learned", "kernels"]
 FORBIDDEN = {"pinocchio", "cdl_el.plant", "cdl_el.robots", "cdl_el.simulator",
              "cdl_el.scenario", "cdl_el.results", "example_robot_data", "yourdfpy"}
 
