@@ -21,7 +21,7 @@ from numpy.typing import NDArray
 
 from .controller import agent_errors, agent_features, dot
 from .estimator import agent_estimator, estimator_second_derivative
-from .rbf import allocate_centres
+from .rbf import allocate_centres, lattice_factors, lattice_product
 
 #: Steps between allocation checks of a trajectory network (10 ms at dt = 1e-3).
 ALLOCATE_EVERY = 10
@@ -33,7 +33,7 @@ ALLOCATE_EVERY = 10
 # numba's argument dispatch costs about 0.1 us per array, as much as the arithmetic of a
 # whole stage of the paper's network. The field ids are compile-time constants in the kernel.
 _FLOAT_FIELDS = (
-    "x", "k0", "k1", "k2", "k3", "xs", "tau", "S", "G", "rk", "e", "r", "y", "dxhat",
+    "x", "k0", "k1", "k2", "k3", "xs", "tau", "S", "S_full", "G", "rk", "e", "r", "y", "dxhat",
     "d2xhat", "z",
     "par", "K", "A0", "chi", "grid", "inv_eta2", "inv_scale2", "centers", "in_w", "W_sum",
     "rec_q", "rec_dq", "rec_tau", "rec_e", "rec_r", "rec_H_nn", "rec_dqr", "rec_ddqr",
@@ -42,16 +42,16 @@ _FLOAT_FIELDS = (
 _INT_FIELDS = ("in_ptr", "in_src", "active")
 #: The (T, N, n) records, in field order.
 RECORDED_SIGNALS = ("q", "dq", "tau", "e", "r", "H_nn", "dqr", "ddqr", "xhat1", "W_norm")
-(F_X, F_K0, F_K1, F_K2, F_K3, F_XS, F_TAU, F_S, F_G, F_RK, F_E, F_R, F_Y, F_DX, F_D2X, F_Z,
+(F_X, F_K0, F_K1, F_K2, F_K3, F_XS, F_TAU, F_S, F_SFULL, F_G, F_RK, F_E, F_R, F_Y, F_DX, F_D2X, F_Z,
  F_PAR, F_K, F_A0, F_CHI, F_GRID, F_IETA, F_ISCALE, F_CENT, F_INW, F_WSUM, F_RQ, F_RDQ,
  F_RTAU, F_RE, F_RR, F_RH, F_RDQR, F_RDDQR, F_RXH, F_RWN, F_RCHI, F_RA) = range(len(_FLOAT_FIELDS))
 J_PTR, J_SRC, J_ACT = range(len(_INT_FIELDS))
 # Integer scalars at the head of iw; the kernel itself advances K_REC and N_WIN.
 (I_N, I_n, I_P, I_ADAPT, I_XHAT2, I_KIND, I_REC_EVERY, I_GROW, I_BLOCK, I_K_REC, I_N_WIN,
- I_N_REC, I_PMAX, I_NODES, I_EDGES) = range(15)
+ I_N_REC, I_PMAX, I_NODES, I_EDGES, I_SP) = range(16)
 # Then the offsets of the float fields (one more: the end of the last field), and of the
 # int fields, which follow in iw.
-I_FOFF = 16
+I_FOFF = 17
 I_IOFF = I_FOFF + len(_FLOAT_FIELDS) + 1
 I_HEAD = I_IOFF + len(_INT_FIELDS) + 1
 # Float scalars of the "par" field.
@@ -146,8 +146,14 @@ def _rhs(fw, iw, stage, step, kprev, kout):
 @njit(cache=True, fastmath={"reassoc"}, inline="always")
 def _agent(fw, iw, stage, step, kout, i):
     """Layer 1 and layer 2 of agent i at the stage state xs: writes its rows of kout
-    (chihat', Ahat'), S_stage, G_stage, tau, e, r and y = What_s^T S_s."""
-    N, n, P = iw[I_N], iw[I_n], iw[I_P]
+    (chihat', Ahat'), its stored features and G of this stage, tau, e, r and
+    y = What_s^T S_s.
+
+    A lattice's features are stored as their (2n, nodes) factors, S = g_0 (x) ... (x) g_2n-1,
+    so S_t . S_s = prod_d g_t,d . g_s,d costs 2n nodes flops and the stored features
+    stay in cache for any N; a trajectory network's truncated features are stored whole.
+    """
+    N, n, P, SP = iw[I_N], iw[I_n], iw[I_P], iw[I_SP]
     m = 2 * n
     odq, och = N * n, 2 * N * n
     oA = och + N * m
@@ -166,13 +172,13 @@ def _agent(fw, iw, stage, step, kout, i):
     row = 2 * (step - iw[I_BLOCK]) + (stage + 1) // 2
     chi0 = _at(fw, iw[I_FOFF + F_CHI] + row * m, (m,))
     A0 = _at(fw, iw[I_FOFF + F_A0], (m, m))
-    grid = _at(fw, iw[I_FOFF + F_GRID], (m, iw[I_NODES]))
+    nodes = iw[I_NODES]
+    grid = _at(fw, iw[I_FOFF + F_GRID], (m, nodes))
     inv_eta2 = _f(fw, iw, F_IETA)
-    centers = _at(fw, iw[I_FOFF + F_CENT], (N, iw[I_PMAX], m))
     active = _i(iw, J_ACT)
-    S_all = _at(fw, iw[I_FOFF + F_S], (4, N, P))
+    S_all = _at(fw, iw[I_FOFF + F_S], (4, N, SP))
     G_all = _at(fw, iw[I_FOFF + F_G], (4, N, n))
-    S, G = S_all[stage], G_all[stage]
+    G = G_all[stage]
     rk = _at(fw, iw[I_FOFF + F_RK], (4, 6))
     tau = _at(fw, iw[I_FOFF + F_TAU], (N, n))
     e = _at(fw, iw[I_FOFF + F_E], (N, n))
@@ -182,18 +188,37 @@ def _agent(fw, iw, stage, step, kout, i):
     scratch = _at(fw, iw[I_FOFF + F_Z] + i * (m + 4), (m + 4,))  # this agent's own
     z, D = scratch[:m], scratch[m:]
     Pi = active[i]
+    adapt = iw[I_ADAPT] != 0
     agent_estimator(i, chihat, Ahat, chi0, A0, _i(iw, J_PTR), _i(iw, J_SRC),
                     _f(fw, iw, F_INW), par[P_BETA1], par[P_BETA2], kchi, kA)
-    agent_features(i, q, dq, iw[I_KIND], grid, inv_eta2, centers, active, par[P_CUTOFF2], S,
-                   z)
+    if iw[I_KIND] == 0:
+        for j in range(n):
+            z[j] = q[i, j]
+            z[n + j] = dq[i, j]
+        oS = iw[I_FOFF + F_S]
+        g = _at(fw, oS + (stage * N + i) * SP, (m, nodes))
+        lattice_factors(z, grid, inv_eta2, g)
+        S = _at(fw, iw[I_FOFF + F_SFULL], (P,))
+        lattice_product(g, S)
+        if adapt:
+            for t in range(stage):
+                gt = _at(fw, oS + (t * N + i) * SP, (m, nodes))
+                prod = rk[stage, 1 + t]
+                for d in range(m):
+                    prod *= dot(gt[d], g[d], nodes)
+                D[t] = prod
+    else:
+        centers = _at(fw, iw[I_FOFF + F_CENT], (N, iw[I_PMAX], m))
+        agent_features(i, q, dq, 1, grid, inv_eta2, centers, active, par[P_CUTOFF2],
+                       S_all[stage], z)
+        S = S_all[stage, i]
+        if adapt:
+            for t in range(stage):
+                D[t] = rk[stage, 1 + t] * dot(S_all[t, i], S, Pi)
     agent_errors(i, q, dq, chihat, kchi, par[P_LAM], iw[I_XHAT2] != 0, e, r)
-    adapt = iw[I_ADAPT] != 0
-    if adapt:
-        for t in range(stage):
-            D[t] = rk[stage, 1 + t] * dot(S_all[t, i], S[i], Pi)
     A_s = rk[stage, 0]
     for j in range(n):
-        acc = A_s * dot(W[i, j], S[i], Pi)
+        acc = A_s * dot(W[i, j], S, Pi)
         if adapt:
             for t in range(stage):
                 acc += D[t] * G_all[t, i, j]
@@ -205,18 +230,27 @@ def _agent(fw, iw, stage, step, kout, i):
 @njit(cache=True, fastmath={"reassoc"})
 def _advance_weights(fw, iw):
     """What <- A_end What + sum_t C_t G_t S_t^T: RK4's weight update (see :func:`_rhs`)."""
-    N, n, P = iw[I_N], iw[I_n], iw[I_P]
+    N, n, P, SP = iw[I_N], iw[I_n], iw[I_P], iw[I_SP]
     m = 2 * n
     oW = 2 * N * n + N * m + N * m * m
     W = _at(fw, iw[I_FOFF + F_X] + oW, (N, n, P))
-    S_all = _at(fw, iw[I_FOFF + F_S], (4, N, P))
+    S_all = _at(fw, iw[I_FOFF + F_S], (4, N, SP))
     G_all = _at(fw, iw[I_FOFF + F_G], (4, N, n))
     rk = _at(fw, iw[I_FOFF + F_RK], (4, 6))
+    lattice = iw[I_KIND] == 0
+    nodes = iw[I_NODES]
+    oS, oF = iw[I_FOFF + F_S], iw[I_FOFF + F_SFULL]
     a = rk[0, 5]
     active = _i(iw, J_ACT)
     for i in range(N):
         Pi = active[i]
-        s0, s1, s2, s3 = S_all[0, i], S_all[1, i], S_all[2, i], S_all[3, i]
+        if lattice:  # rebuild the four stages' features from their factors
+            full = _at(fw, oF, (4, P))
+            for t in range(4):
+                lattice_product(_at(fw, oS + (t * N + i) * SP, (m, nodes)), full[t])
+            s0, s1, s2, s3 = full[0], full[1], full[2], full[3]
+        else:
+            s0, s1, s2, s3 = S_all[0, i], S_all[1, i], S_all[2, i], S_all[3, i]
         for j in range(n):
             g0 = rk[1, 5] * G_all[0, i, j]
             g1 = rk[2, 5] * G_all[1, i, j]
@@ -457,11 +491,13 @@ def build_workspace(x0: NDArray, N: int, n: int, P: int, *, h: float, gains, net
         h, g.beta1, g.beta2, g.lam, g.Gamma, g.sigma, net.cutoff**2 if kind else 0.0,
         window[0], window[1], bound, spacing2)
     oW = 2 * N * n + N * m + N * m * m
+    SP = grid.size if kind == 0 else P
     rec = n_rec * N * n
     nan = np.nan
     floats = {
         "x": x0, "k0": oW, "k1": oW, "k2": oW, "k3": oW, "xs": oW,
-        "tau": N * n, "S": 4 * N * P, "G": 4 * N * n,
+        # Stored features per stage and agent: a lattice's factors, or S itself.
+        "tau": N * n, "S": 4 * N * SP, "S_full": 4 * P if kind == 0 else 0, "G": 4 * N * n,
         "rk": rk4_weight_coefficients(h, g.Gamma * g.sigma if adapt else 0.0),
         "e": N * n, "r": N * n, "y": N * n, "dxhat": N * m,
         "d2xhat": N * m, "z": N * (m + 4), "par": par,
@@ -475,8 +511,8 @@ def build_workspace(x0: NDArray, N: int, n: int, P: int, *, h: float, gains, net
     ints = {"in_ptr": graph.in_ptr, "in_src": graph.in_src, "active": active}
     fw, iw, fv, iv = pack_workspace(floats, ints)
     iw[[I_N, I_n, I_P, I_ADAPT, I_XHAT2, I_KIND, I_REC_EVERY, I_GROW, I_N_REC, I_PMAX,
-       I_NODES, I_EDGES]] = (
+       I_NODES, I_EDGES, I_SP]] = (
         N, n, P, int(adapt), int(g.use_xhat2), kind, record_every,
         int(kind == 1 and net.allocate and adapt), n_rec, centers.shape[1],
-        grid.shape[1], graph.in_src.size)
+        grid.shape[1], graph.in_src.size, SP)
     return Workspace(fw, iw, fv, iv)

@@ -27,7 +27,7 @@ from .errors import ConfigError
 MAX_NEURONS = 2**22
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def lattice_features(z: NDArray, grid: NDArray, inv_eta2: NDArray, out: NDArray) -> None:
     """Write S(z) of a full lattice into ``out`` (nodes ** dim,), by the factorised product.
 
@@ -37,17 +37,34 @@ def lattice_features(z: NDArray, grid: NDArray, inv_eta2: NDArray, out: NDArray)
         inv_eta2: (dim,) 1 / eta_d^2.
         out: (nodes ** dim,) output buffer.
     """
+    g = np.empty(grid.shape)
+    lattice_factors(z, grid, inv_eta2, g)
+    lattice_product(g, out)
+
+
+@njit(cache=True, inline="always")
+def lattice_factors(z, grid, inv_eta2, g):
+    """g[d, c] = exp(-(z_d - grid[d, c])^2 / eta_d^2): S(z) is the outer product of the rows."""
     dim, k = grid.shape
+    for d in range(dim):
+        for c in range(k):
+            u = z[d] - grid[d, c]
+            g[d, c] = np.exp(-u * u * inv_eta2[d])
+
+
+@njit(cache=True, inline="always")
+def lattice_product(g, out):
+    """out = g[0] (x) g[1] (x) ... (x) g[dim-1], the last dimension fastest (neuron order)."""
+    dim, k = g.shape
     out[0] = 1.0
     # Build from the least significant dimension up, so every inner loop runs forward
-    # over a contiguous block: out[c * size + idx] = g_d[c] * out[idx]. Unsigned indices
+    # over a contiguous block: out[c * size + idx] = g[d, c] * out[idx]. Unsigned indices
     # spare numba's negative-index wraparound, which keeps these loops from vectorising
     # (about 2x for the paper's lattice).
     size = uint64(1)
     for d in range(dim - 1, -1, -1):
         for c in range(k - 1, -1, -1):
-            u = z[d] - grid[d, c]
-            gc = np.exp(-u * u * inv_eta2[d])
+            gc = g[d, c]
             base = uint64(c) * size
             for idx in range(size):
                 out[base + idx] = out[idx] * gc
@@ -141,7 +158,7 @@ def gaussian_features(Z: ArrayLike, centers: ArrayLike, eta: ArrayLike) -> NDArr
     const = np.sum(centers**2 * inv, axis=1)
     scaled = (centers * inv).T
     out = np.empty((Z.shape[0], centers.shape[0]))
-    chunk = max(1, int(4e6 // max(1, centers.shape[0])))  # bounds the (chunk, P) temporaries
+    chunk = max(1, int(1e6 // max(1, centers.shape[0])))  # bounds the (chunk, P) temporaries
     for lo in range(0, Z.shape[0], chunk):
         z = Z[lo : lo + chunk]
         exponent = (z**2) @ inv.T - 2.0 * (z @ scaled) + const

@@ -83,8 +83,12 @@ class ReferenceResult:
 
 def simulate(plant: Plant, leader: Leader, graph: Graph, network: LatticeRBF, gains: Gains,
              q0: NDArray, dq0: NDArray, duration: float, dt: float = 1e-3,
-             record_every: int = 10, adapt: bool = True) -> ReferenceResult:
-    """RK4 of the closed loop; records t, q, dq every ``record_every`` steps."""
+             record_every: int = 10, adapt: bool = True,
+             W0: NDArray | None = None) -> ReferenceResult:
+    """RK4 of the closed loop; records t, q, dq every ``record_every`` steps.
+
+    ``W0`` (N, P, n) are the initial weights (default zeros); ``adapt = False`` freezes
+    them (reuse of a learned model)."""
     N, n = plant.N, plant.n
     m = 2 * n
     adjacency = graph.adjacency()
@@ -93,7 +97,8 @@ def simulate(plant: Plant, leader: Leader, graph: Graph, network: LatticeRBF, ga
     state = {
         "q": np.array(q0, dtype=float), "dq": np.array(dq0, dtype=float),
         "chihat": np.zeros((N, m)), "Ahat": np.zeros((N, m, m)),
-        "W": np.zeros((N, network.num_neurons, n)),
+        "W": (np.zeros((N, network.num_neurons, n)) if W0 is None
+              else np.array(W0, dtype=float)),
     }
 
     def rhs(t, s):

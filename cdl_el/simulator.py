@@ -221,7 +221,7 @@ class ClosedLoop:
                 if progress is not None:
                     progress(t)
                 if monitor is not None:
-                    monitor(t, self._view(x, 0), chi[2 * (step - block_start), :n])
+                    monitor(t, self._view(x, 0), chi[2 * (step - block_start), :n].copy())
                 if should_stop is not None and should_stop():
                     status, message = "interrupted", f"interrupted at t = {t:.3f} s"
                     break
@@ -238,16 +238,16 @@ class ClosedLoop:
         wall = time.perf_counter() - started
         k_rec, n_window = int(iw[kn.I_K_REC]), int(iw[kn.I_N_WIN])
         shape = (n_rec, N, n)
-        # Views into the workspace (no copy: the records are most of its memory).
-        recs = {k: fv[f"rec_{k}"].reshape(shape)[:k_rec] for k in kn.RECORDED_SIGNALS}
+        # Copies, so that a result does not keep the whole workspace alive.
+        recs = {k: fv[f"rec_{k}"].reshape(shape)[:k_rec].copy() for k in kn.RECORDED_SIGNALS}
         W_view = self._view(x, 4)
         W_sum = fv["W_sum"].reshape(N, n, P)
         active = iv["active"]
         centers = fv["centers"].reshape(self.centers.shape)
         return SimulationResult(
             t=np.arange(k_rec) * (record_every * dt), **recs,
-            chi_error=fv["rec_chi_error"].reshape(n_rec, N)[:k_rec],
-            A_error=fv["rec_A_error"].reshape(n_rec, N)[:k_rec],
+            chi_error=fv["rec_chi_error"].reshape(n_rec, N)[:k_rec].copy(),
+            A_error=fv["rec_A_error"].reshape(n_rec, N)[:k_rec].copy(),
             W_final=W_view.transpose(0, 2, 1).copy(),
             W_bar=(W_sum / n_window).transpose(0, 2, 1).copy() if n_window else None,
             window=(float(window[0]), float(window[1])), window_samples=n_window,

@@ -2,11 +2,16 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
+import pytest
 
 from cdl_el import config
 from cdl_el.reference import simulate
 from cdl_el.scenario import build
+
+REPO = Path(__file__).resolve().parents[1]
 
 
 def test_fast_path_equals_reference_over_20s():
@@ -22,3 +27,45 @@ def test_fast_path_equals_reference_over_20s():
     assert np.abs(fast.q - ref.q).max() <= 1e-9
     # Not trivially equal: the robots moved and learned something.
     assert np.abs(ref.dq).max() > 0.5
+
+
+def _paper(duration: float, **sections):
+    raw = config.read_raw(config.bundled_config_path())
+    base = config.bundled_config_path().parent
+    raw["robots"]["urdf"] = [str((base / p).resolve()) for p in raw["robots"]["urdf"]]
+    raw["simulation"]["duration"] = duration
+    for key, value in sections.items():
+        raw[key] = {**raw.get(key, {}), **value}
+    return build(config.validate(raw, base))
+
+
+@pytest.mark.parametrize("case", ["xhat2", "frozen_weights", "two_merged_groups"])
+def test_fast_path_equals_reference_in_other_modes(case):
+    """The other code paths equal the reference too (max |q|, |dq| differences <= 1e-9):
+    the xhat_i2 reference velocity; frozen non-zero weights (reuse of a learned model); and
+    40 heterogeneous arms, more joints than one merged Pinocchio model holds."""
+    W0, adapt, duration = None, True, 4.0
+    if case == "xhat2":
+        scn = _paper(duration, controller={"reference_velocity": "xhat2"})
+    elif case == "frozen_weights":
+        scn = _paper(duration)
+        rng = np.random.default_rng(7)
+        W0 = rng.normal(scale=2.0, size=(scn.N, scn.network.num_neurons, scn.n))
+        adapt = False
+    else:
+        duration = 1.5
+        N = 40
+        rng = np.random.default_rng(N)
+        scn = _paper(duration, robots={"urdf": [str(REPO / "urdf" / "paper_robot_2.urdf")],
+                                       "agents": N, "heterogeneity": 0.2},
+                     graph={"edges": [[int(rng.integers(0, i)), i, 1.0]
+                                      for i in range(1, N + 1)]},
+                     initial={"q": [0.2, 0.1], "dq": [0.0, 0.0]})
+        assert len(scn.plant.groups) == 2
+    fast = scn.closed_loop(W0=W0, adapt=adapt).run(duration, 1e-3, 10)
+    ref = simulate(scn.plant, scn.leader, scn.graph, scn.network, scn.gains, scn.q0, scn.dq0,
+                   duration, 1e-3, 10, adapt=adapt, W0=W0)
+    assert fast.q.shape == ref.q.shape
+    assert np.abs(fast.dq - ref.dq).max() <= 1e-9
+    assert np.abs(fast.q - ref.q).max() <= 1e-9
+    assert np.abs(ref.dq).max() > 0.1
