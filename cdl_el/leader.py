@@ -110,7 +110,9 @@ class Leader:
             m = self.A0.shape[0]
             offsets = (coarse[:, None] @ fine[None]).reshape(-1, m, m)[:count]
             self._offset_cache = {key: offsets}  # keep one grid: the simulator reuses it
-        return offsets @ base
+        # einsum, not matmul: no BLAS call, whose worker threads would then spin on the
+        # second core for a while after every block of the simulation.
+        return np.einsum("kij,j->ki", offsets, base)
 
     def reference(self, chi: NDArray) -> tuple[NDArray, NDArray, NDArray]:
         """Joint-space reference (q, dq, ddq), each (..., n), from leader states (..., 2n)."""

@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
+from threadpoolctl import threadpool_limits
 
 from . import kernels as kn
 from .graph import Graph
@@ -202,38 +203,42 @@ class ClosedLoop:
         block_start, block_rows = 0, 0
         started = time.perf_counter()
         step = 0
-        for step in range(steps + 1):
-            if 2 * (step - block_start) + 2 >= block_rows:
-                block_start = step
-                block_rows = 2 * min(LEADER_BLOCK, steps - step + 1) + 1
-                chi[:block_rows] = self.leader.states_on_grid(step * dt, 0.5 * dt, block_rows)
-                iw[kn.I_BLOCK] = step
-            code = kernel(fw, iw, acc, 0, step)
-            if code != kn.STEPPED:
-                t = step * dt
-                if code == kn.DIVERGED:
-                    bad = self._first_bad_agent(x, divergence_bound)
-                    status = "diverged"
-                    message = (f"simulation diverged at t = {t:.3f} s, agent {bad}: state "
-                               f"non-finite or beyond divergence_bound = {divergence_bound:g}; "
-                               "lower the gains (controller.K, Gamma) or simulation.dt")
+        # The loop's only BLAS calls are the leader's per-block expm: one thread is plenty,
+        # and OpenBLAS's idle workers would otherwise spin on a second core for the whole
+        # run (a second run in parallel, e.g. a study on Dask, would lose that core).
+        with threadpool_limits(limits=1, user_api="blas"):
+            for step in range(steps + 1):
+                if 2 * (step - block_start) + 2 >= block_rows:
+                    block_start = step
+                    block_rows = 2 * min(LEADER_BLOCK, steps - step + 1) + 1
+                    chi[:block_rows] = self.leader.states_on_grid(step * dt, 0.5 * dt, block_rows)
+                    iw[kn.I_BLOCK] = step
+                code = kernel(fw, iw, acc, 0, step)
+                if code != kn.STEPPED:
+                    t = step * dt
+                    if code == kn.DIVERGED:
+                        bad = self._first_bad_agent(x, divergence_bound)
+                        status = "diverged"
+                        message = (f"simulation diverged at t = {t:.3f} s, agent {bad}: state "
+                                   f"non-finite or beyond divergence_bound = {divergence_bound:g}; "
+                                   "lower the gains (controller.K, Gamma) or simulation.dt")
+                        break
+                    if progress is not None:
+                        progress(t)
+                    if monitor is not None:
+                        monitor(t, self._view(x, 0), chi[2 * (step - block_start), :n].copy())
+                    if should_stop is not None and should_stop():
+                        status, message = "interrupted", f"interrupted at t = {t:.3f} s"
+                        break
+                if step == steps:
                     break
-                if progress is not None:
-                    progress(t)
-                if monitor is not None:
-                    monitor(t, self._view(x, 0), chi[2 * (step - block_start), :n].copy())
-                if should_stop is not None and should_stop():
-                    status, message = "interrupted", f"interrupted at t = {t:.3f} s"
-                    break
-            if step == steps:
-                break
-            acc = accel()
-            kernel(fw, iw, acc, 1, step)
-            acc = accel()
-            kernel(fw, iw, acc, 2, step)
-            acc = accel()
-            kernel(fw, iw, acc, 3, step)
-            acc = accel()
+                acc = accel()
+                kernel(fw, iw, acc, 1, step)
+                acc = accel()
+                kernel(fw, iw, acc, 2, step)
+                acc = accel()
+                kernel(fw, iw, acc, 3, step)
+                acc = accel()
 
         wall = time.perf_counter() - started
         k_rec, n_window = int(iw[kn.I_K_REC]), int(iw[kn.I_N_WIN])
