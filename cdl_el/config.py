@@ -15,6 +15,7 @@ from __future__ import annotations
 import copy
 import difflib
 import math
+import re
 import sys
 from collections.abc import Callable, Mapping
 from importlib import resources
@@ -446,4 +447,16 @@ def to_toml(cfg: Mapping[str, Any]) -> str:
         return {k: (strip(v) if isinstance(v, Mapping) else v)
                 for k, v in d.items() if v is not None}
 
-    return tomli_w.dumps(strip(cfg))
+    data = strip(cfg)
+    text = tomli_w.dumps(data)
+    # tomli-w puts every array element on its own line (16 lines for a 4 x 4 matrix). Put
+    # arrays of numbers and booleans on one line each, so a matrix reads row by row; the
+    # result must parse back to the same data.
+    compact = _INNERMOST_SCALAR_ARRAY.sub(
+        lambda m: "[" + ", ".join(_ARRAY_ITEM.findall(m.group(0))) + "]", text)
+    return compact if tomllib.loads(compact) == tomllib.loads(text) else text
+
+
+# A multi-line array whose items are all numbers or booleans (no nested brackets or quotes).
+_INNERMOST_SCALAR_ARRAY = re.compile(r"\[\n(?:[ \t]*[-+0-9.eEinfatrulsn_]+,\n)+[ \t]*\]")
+_ARRAY_ITEM = re.compile(r"^[ \t]*([^,\n]+),$", re.MULTILINE)

@@ -83,3 +83,19 @@ def test_resolved_config_round_trips(tmp_path):
     again = config.load(path)
     build(again)
     assert again == cfg
+
+
+def test_resolved_config_writes_matrices_row_by_row():
+    """Numeric arrays are written one per line (a 4 x 4 A0 takes four lines, not 16), and the
+    compact text parses back to exactly the data."""
+    import tomllib
+
+    cfg = config.load(config.bundled_config_path())
+    text = config.to_toml(cfg)
+    assert "    [0.0, 0.0, 1.0, 0.0],\n    [0.0, 0.0, 0.0, 1.0],\n" in text
+    assert "chi0 = [0.0, 0.8, 0.8, 0.0]\n" in text
+    data = tomllib.loads(text)
+    assert data["leader"]["A0"] == [[0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0],
+                                    [-1.0, 0.0, 0.0, 0.0], [0.0, -1.0, 0.0, 0.0]]
+    assert data["graph"]["edges"][0] == [0, 1, 1.0]
+    assert data["robots"]["urdf"] == [str(p) for p in cfg["robots"]["urdf"]]
