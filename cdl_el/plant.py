@@ -83,12 +83,9 @@ class Plant:
         # (cos, sin). integrate(neutral, theta) maps one to the other for every joint type.
         self.continuous = any(g[2].nq != g[2].nv for g in self.groups)
         self._single = len(self.groups) == 1 and not self.continuous
-        self._neutrals = [pin.neutral(m) for m in self.models]
 
     def _config(self, agent: int, theta: NDArray) -> NDArray:
-        if self.models[agent].nq == self.models[agent].nv:
-            return theta
-        return pin.integrate(self.models[agent], self._neutrals[agent], theta)
+        return self.robots[agent].configuration(theta)
 
     def bind(self, q: NDArray, dq: NDArray, tau: NDArray) -> Callable[[], NDArray]:
         """A zero-argument callable returning q'' (N n,) of every agent for the current

@@ -88,7 +88,9 @@ MEMORY_BUDGET = 8 * 2**30
 
 def _check_memory(N: int, n: int, P: int, duration: float, dt: float, record_every: int) -> None:
     """Refuse, before any work, a run whose arrays would not fit in memory."""
-    state = N * (2 * n + 2 * n + 4 * n * n + P * n) * 8 * 7  # x, stage buffers, W sum
+    # x and its stage buffers; What, its window sum and the two copies in the result; the
+    # stored features of the four stages.
+    state = N * ((4 * n + 4 * n * n) * 6 + P * n * 4 + 4 * P) * 8
     records = (duration / dt / record_every + 1) * N * (10 * n + 2) * 8 * 2  # + evaluation
     if state > MEMORY_BUDGET:
         raise ConfigError("network.nodes", f"the network has {P} neurons per agent, "
@@ -98,6 +100,41 @@ def _check_memory(N: int, n: int, P: int, duration: float, dt: float, record_eve
         raise ConfigError("simulation.record_rate", f"recording {duration:g} s at this rate "
                                                     f"needs {records / 2**30:.1f} GiB; lower "
                                                     "simulation.record_rate or the duration")
+
+
+#: RK4 is stable for y' = -a y while dt a <= 2.785 (its stability limit on the real axis).
+RK4_REAL_AXIS_LIMIT = 2.785
+
+
+def _check_step_size(plant: Plant, K: np.ndarray, q0: np.ndarray, dt: float) -> None:
+    """Refuse a step the feedback alone makes numerically unstable.
+
+    Near the reference the filtered error obeys M r' ~ -K r, whose fastest mode decays at
+    the largest eigenvalue a of M^-1 K; RK4 then needs dt a <= 2.785. Light links (a
+    wrist) with the gains of a heavy arm exceed it, and the run would blow up within
+    milliseconds. This is the simulator's check, on the true plant: the controller never
+    sees M.
+    """
+    if np.any(K < 0):
+        return  # a destabilising gain is the user's experiment; the run reports divergence
+    sqrt_k = np.sqrt(K)
+    for i, robot in enumerate(plant.robots):
+        M = plant.mass_matrix(i, q0[i])
+        rates, vectors = np.linalg.eigh(sqrt_k[:, None] * np.linalg.inv(M) * sqrt_k[None, :])
+        if rates[-1] * dt > RK4_REAL_AXIS_LIMIT:
+            # Joints to soften, from the diagonal estimate K_j / M_jj (the dominant joint of
+            # the fastest mode if coupling alone is to blame).
+            k_max = 0.9 * RK4_REAL_AXIS_LIMIT / dt * np.diag(M)
+            joints = [int(j) for j in np.nonzero(k_max < K)[0]] or [
+                int(np.argmax(np.abs(vectors[:, -1])))]
+            which = ", ".join(f"'{robot.joint_names[j]}' below about {k_max[j]:.2g}"
+                              for j in joints)
+            raise ConfigError(
+                "simulation.dt",
+                f"dt = {dt:g} s is too large for agent {i + 1} ({robot.name}): its fastest "
+                f"feedback mode (M^-1 K at the initial pose) has rate {rates[-1]:.3g} 1/s and "
+                f"RK4 needs dt <= {RK4_REAL_AXIS_LIMIT / rates[-1]:.2g} s; set simulation.dt, "
+                f"or lower controller.K of {which}")
 
 
 def _load_robots(cfg: dict[str, Any]) -> tuple[list[Robot], list[tuple[float, ...] | None]]:
@@ -239,6 +276,7 @@ def build(cfg: dict[str, Any]) -> Scenario:
     cfg["learning"]["window"] = list(window)
     record_every = int(round(1.0 / (sim["record_rate"] * sim["dt"])))
     _check_memory(N, n, network.num_neurons, duration, sim["dt"], record_every)
+    _check_step_size(plant, gains.K, q0, sim["dt"])
     return Scenario(cfg, robots, plant, leader, graph, network, gains, q0, dq0, window,
                     record_every)
 

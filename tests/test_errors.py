@@ -91,6 +91,9 @@ CASES: list[tuple[str, Callable[[Path, Path], list[str]], str]] = [
      "one row of 2 joint values per agent"),
     ("dt-zero", lambda t, r: ["--set", "simulation.dt=0"], "simulation.dt"),
     ("dt-nan", lambda t, r: ["--set", "simulation.dt=nan"], "must be finite"),
+    # The paper's gains on a UR3's light wrist: numerically unstable RK4, refused up front.
+    ("dt-too-large-for-gains", lambda t, r: ["--robot", "ur3", "--duration", "1"],
+     "RK4 needs dt"),
     ("negative-gain", lambda t, r: ["--set", "controller.K=-10"], "controller.K"),
     ("negative-sigma", lambda t, r: ["--set", "controller.sigma=-1e-3"], "controller.sigma"),
     ("eta-zero", lambda t, r: ["--set", "network.eta=0"], "network.eta"),
