@@ -29,9 +29,21 @@ ALLOCATE_EVERY = 10
 
 # --- the workspace -------------------------------------------------------------------------
 # Every array the hot loop touches lives in one float64 buffer fw or one int64 buffer iw, at
-# offsets stored in iw. A compiled call then unboxes three arrays instead of twenty-five:
-# numba's argument dispatch costs about 0.1 us per array, as much as the arithmetic of a
-# whole stage of the paper's network. The field ids are compile-time constants in the kernel.
+# offsets stored in iw. A compiled call then unboxes five arguments (fw, iw, the plant's q''
+# and two integers) instead of thirty: numba's argument dispatch costs about 0.1 us per
+# array, as much as the arithmetic of a whole stage of the paper's network. The field ids
+# are compile-time constants in the kernel. The fields (N agents, n joints, m = 2n, P neuron
+# slots):
+#   x          the state [q | q' | chihat | Ahat | What^T (N, n, P)]
+#   k0..k3     RK4 stage derivatives of x without What; xs: the stage state without What
+#   S, S_full  features per stage (4, N, SP): a lattice's factors (SP = m nodes) or S itself
+#              (SP = P); S_full: scratch for a lattice's full features
+#   G          -Gamma r per stage (4, N, n); rk: rk4_weight_coefficients (4, 6)
+#   tau, e, r, y, dxhat, d2xhat   per-agent signals of the last stage; z: per-agent scratch
+#   par        float scalars (P_*); K (n,), A0 (m, m), chi (leader states, rows of m)
+#   grid, inv_eta2, inv_scale2, centers   the network; in_w (and in_ptr, in_src, active in
+#              iw) the graph's CSR in-edges and the active neurons per agent
+#   W_sum      the running sum of What over the learning window; rec_*: the records
 _FLOAT_FIELDS = (
     "x", "k0", "k1", "k2", "k3", "xs", "tau", "S", "S_full", "G", "rk", "e", "r", "y", "dxhat",
     "d2xhat", "z",

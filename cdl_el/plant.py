@@ -32,13 +32,23 @@ MAX_MERGED_DOF = 64
 
 
 def _prefixed(model: pin.Model, prefix: str) -> pin.Model:
-    """A copy of ``model`` whose joint and frame names carry ``prefix`` (for appendModel)."""
+    """A copy of ``model`` whose joint and frame names carry ``prefix`` (for appendModel).
+
+    Frame names are also made unique (a link and a fixed joint may share a name, e.g. the
+    z1's ``gripperStator``): appendModel finds frames by name and refuses ambiguous ones.
+    The merged models serve only the dynamics, so the renamed frames are never looked up.
+    """
     model = pin.Model(model)
     for j in range(1, model.njoints):
         model.names[j] = prefix + model.names[j]
+    seen: set[str] = set()
     for k in range(model.nframes):
         frame = model.frames[k]
-        frame.name = prefix + frame.name
+        name = prefix + frame.name
+        if name in seen:
+            name = f"{name}#{k}"
+        seen.add(name)
+        frame.name = name
         model.frames[k] = frame
     return model
 

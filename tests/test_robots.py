@@ -25,6 +25,15 @@ def test_registry_arm_loads_with_expected_dof(name):
     assert robot.dof == EXPECTED_DOF[name]
     assert not any("finger" in j or "gripper" in j.lower() for j in robot.joint_names)
     assert robot.model.joints[1].shortname() != "JointModelFreeFlyer"
+    # Several agents of the arm share one merged Pinocchio model (appendModel needs unique
+    # frame names: the z1 and so100 have a link and a fixed joint of the same name), and
+    # its ABA equals the per-agent ABA.
+    plant = Plant([robot, robot, robot])
+    rng = np.random.default_rng(1)
+    q, dq, tau = (rng.normal(scale=0.3, size=(3, robot.dof)) for _ in range(3))
+    merged = plant.acceleration(q.ravel(), dq.ravel(), tau.ravel()).reshape(3, robot.dof)
+    np.testing.assert_allclose(merged, plant.acceleration_per_agent(q, dq, tau), rtol=1e-9,
+                               atol=1e-9 * np.abs(merged).max())
 
 
 def test_locked_fingers_are_fixed_at_their_value():
