@@ -243,11 +243,21 @@ def main() -> None:
         summary["agents_exponent_us_per_step"] = exponent(rows, "us_per_step")
         summary["agents_exponent_peak_rss"] = exponent(rows, "peak_rss_mb")
         summary["agents_exponent_state_memory"] = exponent(rows, "state_mb")
+        # State memory against N: a straight line (per-agent slope plus a constant, the
+        # leader's block), with its worst relative residual.
+        pts = np.array([(r["agents"], r["state_mb"]) for r in agent_rows])
+        slope, intercept = np.polyfit(pts[:, 0], pts[:, 1], 1)
+        fit = slope * pts[:, 0] + intercept
+        summary["agents_state_memory_per_agent_kb"] = float(slope * 1024)
+        summary["agents_state_memory_constant_mb"] = float(intercept)
+        summary["agents_state_memory_linear_fit_max_residual"] = float(
+            np.max(np.abs(fit - pts[:, 1]) / pts[:, 1]))
     print(table(rows, ref_us))
     for key in ("agents_exponent_us_per_step", "agents_exponent_peak_rss",
-                "agents_exponent_state_memory"):
+                "agents_exponent_state_memory", "agents_state_memory_per_agent_kb",
+                "agents_state_memory_constant_mb", "agents_state_memory_linear_fit_max_residual"):
         if key in summary:
-            print(f"{key} (N = 20..500): {summary[key]:.3f}")
+            print(f"{key}: {summary[key]:.3f}")
     print(json.dumps(summary, indent=1))
     if args.json:
         args.json.write_text(json.dumps(summary, indent=1) + "\n")

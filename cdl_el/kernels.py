@@ -74,25 +74,24 @@ N_PAR = 11
 STEPPED, RECORDED, DIVERGED = 0, 1, 2
 
 
-@intrinsic
-def _address_to_pointer(typingctx, address):
-    """(int address) -> float64*, so that :func:`numba.carray` can wrap a block of fw."""
-    sig = types.CPointer(types.float64)(types.intp)
+def _pointer_cast(dtype):
+    """An intrinsic (int address) -> dtype*, so that :func:`numba.carray` can wrap a block
+    of a workspace buffer."""
 
-    def codegen(context, builder, signature, args):
-        return builder.inttoptr(args[0], context.get_value_type(signature.return_type))
+    @intrinsic
+    def cast(typingctx, address):
+        sig = types.CPointer(dtype)(types.intp)
 
-    return sig, codegen
+        def codegen(context, builder, signature, args):
+            return builder.inttoptr(args[0], context.get_value_type(signature.return_type))
+
+        return sig, codegen
+
+    return cast
 
 
-@intrinsic
-def _address_to_int_pointer(typingctx, address):
-    sig = types.CPointer(types.int64)(types.intp)
-
-    def codegen(context, builder, signature, args):
-        return builder.inttoptr(args[0], context.get_value_type(signature.return_type))
-
-    return sig, codegen
+_address_to_pointer = _pointer_cast(types.float64)
+_address_to_int_pointer = _pointer_cast(types.int64)
 
 
 # Views of fw and iw for the kernels. numba.carray views carry no reference count: a slice or
