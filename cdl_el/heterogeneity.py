@@ -10,14 +10,22 @@ the per-agent URDFs and the factors used are written to the run directory.
 from __future__ import annotations
 
 import io
+from typing import TYPE_CHECKING
 
 import numpy as np
-import yourdfpy
 
 from .errors import RobotError
 
+if TYPE_CHECKING:
+    import yourdfpy
+
+# yourdfpy (with trimesh) takes about a second to import: it is imported by the functions
+# that edit a URDF, so that a run of identical arms never pays for it.
+
 
 def _load(text: str) -> yourdfpy.URDF:
+    import yourdfpy
+
     try:
         return yourdfpy.URDF.load(io.BytesIO(text.encode()), load_meshes=False,
                                   build_scene_graph=False,
@@ -69,6 +77,8 @@ def scale_urdf(text: str, heterogeneity: float, payload: float,
         masses[link.name] = inertial.mass
     tip = None
     if payload > 0:
+        import yourdfpy
+
         tip = _tip_link(robot)
         point = 1e-6 * np.eye(3)  # a point mass, regularised so the tensor stays valid
         robot.links.append(yourdfpy.Link(
