@@ -454,7 +454,11 @@ def to_toml(cfg: Mapping[str, Any]) -> str:
     # result must parse back to the same data.
     compact = _INNERMOST_SCALAR_ARRAY.sub(
         lambda m: "[" + ", ".join(_ARRAY_ITEM.findall(m.group(0))) + "]", text)
-    return compact if tomllib.loads(compact) == tomllib.loads(text) else text
+    try:
+        same = tomllib.loads(compact) == tomllib.loads(text)
+    except tomllib.TOMLDecodeError:
+        same = False
+    return compact if same else text
 
 
 # A multi-line array whose items are all numbers or booleans (no nested brackets or quotes).

@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from .errors import ConfigError
+from .errors import ConfigError, RobotError
 from .graph import Graph, default_edges
 from .heterogeneity import scale_urdf
 from .leader import Leader, default_harmonics, periodic_leader
@@ -106,35 +106,49 @@ def _check_memory(N: int, n: int, P: int, duration: float, dt: float, record_eve
 RK4_REAL_AXIS_LIMIT = 2.785
 
 
+def _floor2(x: float) -> float:
+    """x rounded down to two significant digits (a bound the user can copy safely)."""
+    e = np.floor(np.log10(x)) - 1
+    return float(np.floor(x / 10**e) * 10**e)
+
+
 def _check_step_size(plant: Plant, K: np.ndarray, q0: np.ndarray, dt: float) -> None:
     """Refuse a step the feedback alone makes numerically unstable.
 
     Near the reference the filtered error obeys M r' ~ -K r, whose fastest mode decays at
-    the largest eigenvalue a of M^-1 K; RK4 then needs dt a <= 2.785. Light links (a
-    wrist) with the gains of a heavy arm exceed it, and the run would blow up within
-    milliseconds. This is the simulator's check, on the true plant: the controller never
-    sees M.
+    the largest eigenvalue a of M^-1 K (that of K^1/2 M^-1 K^1/2); RK4 then needs
+    dt a <= 2.785. Light links (a wrist) with the gains of a heavy arm exceed it, and the
+    run would blow up within milliseconds. The eigenvalues scale with K, so multiplying K
+    by 2.785 / (dt a) or less is a sufficient fix. This is the simulator's check, on the
+    true plant: the controller never sees M.
     """
     if np.any(K < 0):
         return  # a destabilising gain is the user's experiment; the run reports divergence
     sqrt_k = np.sqrt(K)
     for i, robot in enumerate(plant.robots):
         M = plant.mass_matrix(i, q0[i])
-        rates, vectors = np.linalg.eigh(sqrt_k[:, None] * np.linalg.inv(M) * sqrt_k[None, :])
-        if rates[-1] * dt > RK4_REAL_AXIS_LIMIT:
-            # Joints to soften, from the diagonal estimate K_j / M_jj (the dominant joint of
-            # the fastest mode if coupling alone is to blame).
-            k_max = 0.9 * RK4_REAL_AXIS_LIMIT / dt * np.diag(M)
-            joints = [int(j) for j in np.nonzero(k_max < K)[0]] or [
-                int(np.argmax(np.abs(vectors[:, -1])))]
-            which = ", ".join(f"'{robot.joint_names[j]}' below about {k_max[j]:.2g}"
-                              for j in joints)
+        inertia = np.linalg.eigvalsh(M)
+        if not inertia[0] > 1e-12 * max(inertia[-1], 1e-300):
+            j = int(np.argmin(np.diag(M)))
+            raise RobotError(f"agent {i + 1} ({robot.name}): the mass matrix is singular at "
+                             f"the initial pose (joint '{robot.joint_names[j]}' moves almost "
+                             f"no mass, M_jj = {M[j, j]:.3g}); give its child link a mass "
+                             "and inertia, or lock the joint")
+        M_inv = np.linalg.inv(M)
+        rate = float(np.linalg.eigvalsh(sqrt_k[:, None] * M_inv * sqrt_k[None, :])[-1])
+        if rate * dt > RK4_REAL_AXIS_LIMIT:
+            # The stiffest joints: their own rates K_j (M^-1)_jj, fastest first.
+            own = K * np.diag(M_inv)
+            order = [int(j) for j in np.argsort(-own)]
+            stiff = [j for j in order if own[j] * dt > 0.5 * RK4_REAL_AXIS_LIMIT] or order[:1]
+            names = ", ".join(f"'{robot.joint_names[j]}'" for j in stiff)
             raise ConfigError(
                 "simulation.dt",
                 f"dt = {dt:g} s is too large for agent {i + 1} ({robot.name}): its fastest "
-                f"feedback mode (M^-1 K at the initial pose) has rate {rates[-1]:.3g} 1/s and "
-                f"RK4 needs dt <= {RK4_REAL_AXIS_LIMIT / rates[-1]:.2g} s; set simulation.dt, "
-                f"or lower controller.K of {which}")
+                f"feedback mode (M^-1 K at the initial pose) has rate {rate:.3g} 1/s and RK4 "
+                f"needs dt <= {_floor2(RK4_REAL_AXIS_LIMIT / rate):g} s; set simulation.dt, "
+                f"or multiply controller.K by {_floor2(RK4_REAL_AXIS_LIMIT / (dt * rate)):g} "
+                f"or less (stiffest joints: {names})")
 
 
 def _load_robots(cfg: dict[str, Any]) -> tuple[list[Robot], list[tuple[float, ...] | None]]:

@@ -26,6 +26,16 @@ ONE_DOF_URDF = """<robot name="pendulum">
     <axis xyz="0 -1 0"/><limit lower="-3" upper="3" effort="10" velocity="10"/></joint>
 </robot>"""
 
+MASSLESS_LINK_URDF = """<robot name="massless"><link name="base"/>
+  <link name="l1"><inertial><mass value="1.0"/><origin xyz="0.5 0 0"/>
+    <inertia ixx="0.01" iyy="0.01" izz="0.01" ixy="0" ixz="0" iyz="0"/></inertial></link>
+  <link name="l2"/>
+  <joint name="j1" type="revolute"><parent link="base"/><child link="l1"/><axis xyz="0 0 1"/>
+    <limit lower="-3" upper="3" effort="10" velocity="10"/></joint>
+  <joint name="j2" type="revolute"><parent link="l1"/><child link="l2"/><origin xyz="1 0 0"/>
+    <axis xyz="0 0 1"/><limit lower="-3" upper="3" effort="10" velocity="10"/></joint>
+</robot>"""
+
 FIXED_ONLY_URDF = """<robot name="statue"><link name="a"/><link name="b"/>
   <joint name="j" type="fixed"><parent link="a"/><child link="b"/></joint></robot>"""
 
@@ -119,6 +129,8 @@ CASES: list[tuple[str, Callable[[Path, Path], list[str]], str]] = [
      "Pinocchio cannot build"),
     ("urdf-no-joint", lambda t, r: ["--urdf", with_urdf(t, FIXED_ONLY_URDF), "--agents", "2"],
      "no movable joint"),
+    ("urdf-massless-link", lambda t, r: ["--urdf", with_urdf(t, MASSLESS_LINK_URDF)],
+     "mass matrix is singular"),
     ("dof-mismatch-agents", lambda t, r: [write_config(t, lambda c: c["robots"]["urdf"].__setitem__(
         2, with_urdf(t, ONE_DOF_URDF)))], "same number of joints"),
     ("dof-mismatch-leader", lambda t, r: [write_config(t, lambda c: c["robots"].__setitem__(
