@@ -9,6 +9,8 @@ traceback.
 from __future__ import annotations
 
 import argparse
+import os
+import shutil
 import signal
 import sys
 import time
@@ -150,10 +152,17 @@ def _default_out(scenario: str) -> Path:
 
 
 class _StopFlag:
-    """First SIGINT/SIGTERM asks the loop to stop after the current step; a second exits."""
+    """First SIGINT/SIGTERM asks the loop to stop after the current step; a second exits.
 
-    def __init__(self) -> None:
+    It stays installed while the partial run is evaluated and written. The second signal
+    removes the half-written ``partial`` directory and leaves with os._exit: an exception
+    raised from a signal handler can land in a finaliser (``__del__``), where Python only
+    reports it and carries on writing.
+    """
+
+    def __init__(self, partial: Path | None = None) -> None:
         self.requested = False
+        self.partial = partial
         self._old: dict[int, Any] = {}
 
     def __enter__(self) -> _StopFlag:
@@ -167,8 +176,11 @@ class _StopFlag:
 
     def _handle(self, signum: int, frame: object) -> None:
         if self.requested:
+            if self.partial is not None:
+                shutil.rmtree(self.partial, ignore_errors=True)
             sys.stderr.write("\ncdl-el: second interrupt, exiting now\n")
-            raise SystemExit(EXIT_INTERRUPTED)
+            sys.stderr.flush()
+            os._exit(EXIT_INTERRUPTED)
         self.requested = True
         sys.stderr.write("\ncdl-el: interrupt received, finishing the current step "
                          "(interrupt again to exit at once)\n")
@@ -181,7 +193,7 @@ def run(args: argparse.Namespace) -> int:
 
     from . import config as config_mod
     from . import learned
-    from .results import evaluate, load_learned_models, write_run
+    from .results import evaluate, load_learned_models, partial_path, write_run
     from .scenario import build
 
     cfg_path = _resolve_config_path(args.config)
@@ -226,20 +238,20 @@ def run(args: argparse.Namespace) -> int:
     monitor, server = None, None
     if args.view:
         monitor, server = _live_view(scn)
-    try:
-        with _StopFlag() as stop:
+    with _StopFlag(partial=partial_path(out)) as stop:
+        try:
             loop = scn.closed_loop(W0=W0, adapt=(mode == "adaptive"), centers0=centers0)
             res = loop.run(duration, sim["dt"], scn.record_every, scn.window,
                            sim["divergence_bound"], progress=progress, should_stop=stop,
                            monitor=monitor)
-    finally:
-        if server is not None:
-            server.close()
-    if bar is not None:
-        bar.close()
-    ev = evaluate(scn, res, mode)
-    ev.metrics["reused_from"] = reused_from
-    write_run(out, scn, ev, figures=not args.no_figures)
+        finally:
+            if server is not None:
+                server.close()
+        if bar is not None:
+            bar.close()
+        ev = evaluate(scn, res, mode)
+        ev.metrics["reused_from"] = reused_from
+        write_run(out, scn, ev, figures=not args.no_figures)
     if not args.quiet:
         print(summary_table(ev.metrics))
         print(f"run directory: {out}")

@@ -116,6 +116,15 @@ def _i(iw, field):
     return carray(_address_to_int_pointer(iw.ctypes.data + 8 * o), (iw[I_IOFF + field + 1] - o,))
 
 
+@njit(cache=True)
+def state_offsets(N, n):
+    """Offsets of q', chihat, Ahat and What in the state x = [q | q' | chihat | Ahat | What]."""
+    m = 2 * n
+    odq, och = N * n, 2 * N * n
+    oA = och + N * m
+    return odq, och, oA, oA + N * m * m
+
+
 @njit(cache=True, fastmath={"reassoc"})
 def _rhs(fw, iw, stage, step, kprev, kout):
     """One RK4 stage without the plant, for every agent.
@@ -136,8 +145,7 @@ def _rhs(fw, iw, stage, step, kprev, kout):
     m = 2 * n
     h = _f(fw, iw, F_PAR)[P_H]
     c = 0.0 if stage == 0 else (h if stage == 3 else 0.5 * h)
-    odq, och = N * n, 2 * N * n
-    oW = och + N * m + N * m * m
+    odq, och, _, oW = state_offsets(N, n)
     x, xs, kp, ko = _f(fw, iw, F_X), _f(fw, iw, F_XS), _f(fw, iw, kprev), _f(fw, iw, kout)
     if c != 0.0:
         for k in range(oW):
@@ -166,9 +174,7 @@ def _agent(fw, iw, stage, step, kout, i):
     """
     N, n, P, SP = iw[I_N], iw[I_n], iw[I_P], iw[I_SP]
     m = 2 * n
-    odq, och = N * n, 2 * N * n
-    oA = och + N * m
-    oW = oA + N * m * m
+    odq, och, oA, oW = state_offsets(N, n)
     oxs, oko = iw[I_FOFF + F_XS], iw[I_FOFF + kout]
     par = _f(fw, iw, F_PAR)
     q = _at(fw, oxs, (N, n))
@@ -243,7 +249,7 @@ def _advance_weights(fw, iw):
     """What <- A_end What + sum_t C_t G_t S_t^T: RK4's weight update (see :func:`_rhs`)."""
     N, n, P, SP = iw[I_N], iw[I_n], iw[I_P], iw[I_SP]
     m = 2 * n
-    oW = 2 * N * n + N * m + N * m * m
+    oW = state_offsets(N, n)[3]
     W = _at(fw, iw[I_FOFF + F_X] + oW, (N, n, P))
     S_all = _at(fw, iw[I_FOFF + F_S], (4, N, SP))
     G_all = _at(fw, iw[I_FOFF + F_G], (4, N, n))
@@ -316,8 +322,7 @@ def _record(fw, iw, step) -> bool:
     par = _f(fw, iw, F_PAR)
     x = _f(fw, iw, F_X)
     ox = iw[I_FOFF + F_X]
-    oA = 2 * N * n + N * m
-    oW = oA + N * m * m
+    _, _, oA, oW = state_offsets(N, n)
     bound = par[P_BOUND]
     for k in range(x.size):
         if not np.isfinite(x[k]):
@@ -501,7 +506,7 @@ def build_workspace(x0: NDArray, N: int, n: int, P: int, *, h: float, gains, net
          P_BOUND, P_SPACING2]] = (
         h, g.beta1, g.beta2, g.lam, g.Gamma, g.sigma, net.cutoff**2 if kind else 0.0,
         window[0], window[1], bound, spacing2)
-    oW = 2 * N * n + N * m + N * m * m
+    oW = state_offsets(N, n)[3]
     SP = grid.size if kind == 0 else P
     rec = n_rec * N * n
     nan = np.nan

@@ -196,12 +196,18 @@ def evaluate(scn: Scenario, res: SimulationResult, mode: str) -> Evaluation:
     return Evaluation(traj, metrics, models, orbit)
 
 
+def partial_path(out: Path) -> Path:
+    """Where :func:`write_run` builds ``out`` before renaming it (one per process)."""
+    out = Path(out)
+    return out.with_name(out.name + f".partial-{os.getpid()}")
+
+
 def write_run(out: Path, scn: Scenario, ev: Evaluation, figures: bool = True) -> Path:
     """Write the run directory atomically: build ``<out>.partial``, then rename to ``out``."""
     out = Path(out)
     if out.exists():
         raise RunDirectoryError(f"output directory '{out}' already exists; choose another --out")
-    tmp = out.with_name(out.name + f".partial-{os.getpid()}")
+    tmp = partial_path(out)
     if tmp.exists():
         shutil.rmtree(tmp)
     try:

@@ -100,9 +100,10 @@ def test_second_sigint_exits_at_once(tmp_path):
     time.sleep(0.05)
     proc.send_signal(signal.SIGINT)
     proc.wait(timeout=30)
-    assert proc.returncode == 130
-    assert not out.exists()
-    assert not [p for p in os.listdir(tmp_path) if p.startswith("run")]
+    log = b"".join(chunks).decode(errors="replace")[-1500:]
+    assert proc.returncode == 130, (proc.returncode, log)
+    assert not out.exists(), log
+    assert not [p for p in os.listdir(tmp_path) if p.startswith("run")], log
 
 
 def test_reruns_are_bit_identical(tmp_path):
