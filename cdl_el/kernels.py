@@ -58,12 +58,13 @@ RECORDED_SIGNALS = ("q", "dq", "tau", "e", "r", "H_nn", "dqr", "ddqr", "xhat1", 
  F_PAR, F_K, F_A0, F_CHI, F_GRID, F_IETA, F_ISCALE, F_CENT, F_INW, F_WSUM, F_RQ, F_RDQ,
  F_RTAU, F_RE, F_RR, F_RH, F_RDQR, F_RDDQR, F_RXH, F_RWN, F_RCHI, F_RA) = range(len(_FLOAT_FIELDS))
 J_PTR, J_SRC, J_ACT = range(len(_INT_FIELDS))
-# Integer scalars at the head of iw; the kernel itself advances K_REC and N_WIN.
+# Integer scalars at the head of iw; the kernel itself advances K_REC and N_WIN, and names
+# the first diverged agent (1-based) in BAD_AGENT.
 (I_N, I_n, I_P, I_ADAPT, I_XHAT2, I_KIND, I_REC_EVERY, I_GROW, I_BLOCK, I_K_REC, I_N_WIN,
- I_N_REC, I_PMAX, I_NODES, I_EDGES, I_SP) = range(16)
+ I_N_REC, I_PMAX, I_NODES, I_EDGES, I_SP, I_BAD_AGENT) = range(17)
 # Then the offsets of the float fields (one more: the end of the last field), and of the
 # int fields, which follow in iw.
-I_FOFF = 17
+I_FOFF = 18
 I_IOFF = I_FOFF + len(_FLOAT_FIELDS) + 1
 I_HEAD = I_IOFF + len(_INT_FIELDS) + 1
 # Float scalars of the "par" field.
@@ -312,6 +313,29 @@ def rk4_weight_coefficients(h: float, lam: float) -> NDArray:
 
 
 @njit(cache=True)
+def _first_bad_agent(x, N, n, P, bound) -> int:
+    """The first agent (1-based) whose state is non-finite or has |q|, |q'| > bound; 0 if
+    none."""
+    odq, och, oA, oW = state_offsets(N, n)
+    m = 2 * n
+    for i in range(N):
+        for a in range(n):
+            for v in (x[i * n + a], x[odq + i * n + a]):
+                if not abs(v) <= bound:  # also catches NaN
+                    return i + 1
+        for k in range(och + i * m, och + (i + 1) * m):
+            if not np.isfinite(x[k]):
+                return i + 1
+        for k in range(oA + i * m * m, oA + (i + 1) * m * m):
+            if not np.isfinite(x[k]):
+                return i + 1
+        for k in range(oW + i * n * P, oW + (i + 1) * n * P):
+            if not np.isfinite(x[k]):
+                return i + 1
+    return 0
+
+
+@njit(cache=True)
 def _record(fw, iw, step) -> bool:
     """Record the signals at x (stage 0 just ran there); False if the state diverged.
 
@@ -323,13 +347,10 @@ def _record(fw, iw, step) -> bool:
     x = _f(fw, iw, F_X)
     ox = iw[I_FOFF + F_X]
     _, _, oA, oW = state_offsets(N, n)
-    bound = par[P_BOUND]
-    for k in range(x.size):
-        if not np.isfinite(x[k]):
-            return False
-    for k in range(2 * N * n):
-        if abs(x[k]) > bound:
-            return False
+    bad = _first_bad_agent(x, N, n, P, par[P_BOUND])
+    if bad:
+        iw[I_BAD_AGENT] = bad
+        return False
     kr = iw[I_K_REC]
     dq = _at(fw, ox + N * n, (N, n))
     chihat = _at(fw, ox + 2 * N * n, (N, m))

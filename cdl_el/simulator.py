@@ -133,8 +133,9 @@ class ClosedLoop:
         self.N, self.n, self.P = N, n, network.num_neurons
         self.m = 2 * n
         self.adapt = adapt
-        sizes = [N * n, N * n, N * self.m, N * self.m * self.m, N * self.P * n]
-        self.offsets = np.concatenate([[0], np.cumsum(sizes)])
+        # Block offsets of x = [q | q' | chihat | Ahat | What] (the kernels' layout) and its end.
+        self.offsets = np.array([0, *kn.state_offsets(N, n), kn.state_offsets(N, n)[3]
+                                 + N * self.P * n])
         self.x0 = np.zeros(self.offsets[-1])
         self._view(self.x0, 0)[:] = np.asarray(q0, dtype=float).reshape(N, n)
         self._view(self.x0, 1)[:] = np.asarray(dq0, dtype=float).reshape(N, n)
@@ -217,7 +218,7 @@ class ClosedLoop:
                 if code != kn.STEPPED:
                     t = step * dt
                     if code == kn.DIVERGED:
-                        bad = self._first_bad_agent(x, divergence_bound)
+                        bad = int(iw[kn.I_BAD_AGENT])
                         status = "diverged"
                         message = (f"simulation diverged at t = {t:.3f} s, agent {bad}: state "
                                    f"non-finite or beyond divergence_bound = {divergence_bound:g}; "
@@ -263,10 +264,3 @@ class ClosedLoop:
                    "state_bytes": int(fw.nbytes + iw.nbytes - sum(
                        v.nbytes for k, v in fv.items() if k.startswith("rec_")))},
         )
-
-    def _first_bad_agent(self, x, bound) -> int:
-        q, dq = self._view(x, 0), self._view(x, 1)
-        bad = ~(np.isfinite(q).all(1) & np.isfinite(dq).all(1)
-                & (np.abs(q).max(1) <= bound) & (np.abs(dq).max(1) <= bound))
-        return int(np.argmax(bad)) + 1 if bad.any() else 1
-
