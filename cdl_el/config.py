@@ -262,8 +262,8 @@ SCHEMA: dict[str, dict[str, tuple[Checker, Any]]] = {
         "mode": (string(("adaptive", "frozen", "pd")), "adaptive"),
         "lambda": (real(0.0, strict_lo=True), 2.0),
         "K": (real_or_list(0.0, strict_lo=True), 10.0),
-        "Gamma": (real(0.0, strict_lo=True), 10.0),
-        "sigma": (real(0.0), 0.001),
+        "Gamma": (real_or_list(0.0, strict_lo=True), 10.0),
+        "sigma": (real_or_list(0.0), 0.001),
         "reference_velocity": (string(("estimator_derivative", "xhat2")), "estimator_derivative"),
     },
     "network": {

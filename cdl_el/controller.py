@@ -6,7 +6,7 @@ Each agent uses only its own q, q' and its own estimator state:
     qr_i' = v_i - lambda e_i,       v_i = d/dt xhat_i1  (or xhat_i2, the variant)
     r_i   = q_i' - qr_i'
     tau_i = What_i^T S(Z_i) - K r_i,          Z_i = (q_i, q_i')
-    What_i' = -Gamma (S(Z_i) r_i^T + sigma What_i)        (one column per joint)
+    What_ij' = -Gamma_j (S(Z_i) r_ij + sigma_j What_ij)   (column j: joint j's output)
 
 Units: q [rad], q' [rad/s], tau [N m], K [N m s/rad], lambda [1/s].
 ``adapt = False`` freezes What (reuse of a learned model, or the PD baseline with What = 0).
@@ -33,8 +33,8 @@ def control_law(
     active: NDArray,
     lam: float,
     K: NDArray,
-    Gamma: float,
-    sigma: float,
+    Gamma: NDArray,
+    sigma: NDArray,
     adapt: bool,
     use_xhat2: bool,
     tau: NDArray,
@@ -54,7 +54,8 @@ def control_law(
         W: (N, n, P) weights, one row of P per joint (What_i^T).
         S: (N, P) features S(Z_i), Z_i = (q_i, dq_i) (see :mod:`cdl_el.rbf`).
         active: (N,) neurons in use per agent; slots beyond hold S = 0 and W = 0.
-        lam, K, Gamma, sigma: gains; K is the (n,) diagonal of the feedback matrix.
+        lam, K, Gamma, sigma: gains; K, Gamma and sigma are (n,), one value per joint
+            (K the diagonal of the feedback matrix).
         adapt: integrate the weights (False: dW = 0).
         use_xhat2: take xhat_i2 instead of d/dt xhat_i1 as the reference velocity.
         tau, e, r, y: (N, n) outputs: torque, position error, filtered error, W^T S.
@@ -70,7 +71,7 @@ def control_law(
             dW[i, j, :] = 0.0
             if adapt:
                 for p in range(P):
-                    dW[i, j, p] = -Gamma * (S[i, p] * r[i, j] + sigma * W[i, j, p])
+                    dW[i, j, p] = -Gamma[j] * (S[i, p] * r[i, j] + sigma[j] * W[i, j, p])
 
 
 @njit(cache=True, inline="always")

@@ -38,7 +38,7 @@ ALLOCATE_EVERY = 10
 #   k0..k3     RK4 stage derivatives of x without What; xs: the stage state without What
 #   S, S_full  features per stage (4, N, SP): a lattice's factors (SP = m nodes) or S itself
 #              (SP = P); S_full: scratch for a lattice's full features
-#   G          -Gamma r per stage (4, N, n); rk: rk4_weight_coefficients (4, 6)
+#   G          -Gamma_j r per stage (4, N, n); rk: rk4_weight_coefficients per joint (n, 4, 6)
 #   tau, e, r, y, dxhat, d2xhat   per-agent signals of the last stage; z: per-agent scratch
 #   par        float scalars (P_*); K (n,), A0 (m, m), chi (leader states, rows of m)
 #   grid, inv_eta2, inv_scale2, centers   the network; in_w (and in_ptr, in_src, active in
@@ -47,7 +47,7 @@ ALLOCATE_EVERY = 10
 _FLOAT_FIELDS = (
     "x", "k0", "k1", "k2", "k3", "xs", "tau", "S", "S_full", "G", "rk", "e", "r", "y", "dxhat",
     "d2xhat", "z",
-    "par", "K", "A0", "chi", "grid", "inv_eta2", "inv_scale2", "centers", "in_w", "W_sum",
+    "par", "K", "Gam", "A0", "chi", "grid", "inv_eta2", "inv_scale2", "centers", "in_w", "W_sum",
     "rec_q", "rec_dq", "rec_tau", "rec_e", "rec_r", "rec_H_nn", "rec_dqr", "rec_ddqr",
     "rec_xhat1", "rec_W_norm", "rec_chi_error", "rec_A_error",
 )
@@ -55,7 +55,7 @@ _INT_FIELDS = ("in_ptr", "in_src", "active")
 #: The (T, N, n) records, in field order.
 RECORDED_SIGNALS = ("q", "dq", "tau", "e", "r", "H_nn", "dqr", "ddqr", "xhat1", "W_norm")
 (F_X, F_K0, F_K1, F_K2, F_K3, F_XS, F_TAU, F_S, F_SFULL, F_G, F_RK, F_E, F_R, F_Y, F_DX, F_D2X, F_Z,
- F_PAR, F_K, F_A0, F_CHI, F_GRID, F_IETA, F_ISCALE, F_CENT, F_INW, F_WSUM, F_RQ, F_RDQ,
+ F_PAR, F_K, F_GAM, F_A0, F_CHI, F_GRID, F_IETA, F_ISCALE, F_CENT, F_INW, F_WSUM, F_RQ, F_RDQ,
  F_RTAU, F_RE, F_RR, F_RH, F_RDQR, F_RDDQR, F_RXH, F_RWN, F_RCHI, F_RA) = range(len(_FLOAT_FIELDS))
 J_PTR, J_SRC, J_ACT = range(len(_INT_FIELDS))
 # Integer scalars at the head of iw; the kernel itself advances K_REC and N_WIN, and names
@@ -68,9 +68,8 @@ I_FOFF = 18
 I_IOFF = I_FOFF + len(_FLOAT_FIELDS) + 1
 I_HEAD = I_IOFF + len(_INT_FIELDS) + 1
 # Float scalars of the "par" field.
-(P_H, P_BETA1, P_BETA2, P_LAM, P_GAMMA, P_SIGMA, P_CUTOFF2, P_WIN_LO, P_WIN_HI, P_BOUND,
- P_SPACING2) = range(11)
-N_PAR = 11
+(P_H, P_BETA1, P_BETA2, P_LAM, P_CUTOFF2, P_WIN_LO, P_WIN_HI, P_BOUND, P_SPACING2) = range(9)
+N_PAR = 9
 #: Codes returned by a stage-0 call.
 STEPPED, RECORDED, DIVERGED = 0, 1, 2
 
@@ -133,9 +132,10 @@ def _rhs(fw, iw, stage, step, kprev, kout):
     The state except the weights: xs = x + c kprev, kout = f(xs) except q''. ``kprev``
     and ``kout`` are field ids (k0..k3).
 
-    The weights: What' = G S^T - lambda What with G = -Gamma r, lambda = Gamma sigma, is
-    linear in What, so RK4's stage weights are What_s = A_s What + sum_{t<s} B_st G_t S_t^T
-    (:func:`rk4_weight_coefficients`). The control law needs only What_s^T S_s, i.e.
+    The weights: What_j' = G_j S^T - lambda_j What_j with G_j = -Gamma_j r_j and leakage
+    lambda_j = Gamma_j sigma_j (joint j's column), is linear in What, so RK4's stage weights
+    are What_s = A_s What + sum_{t<s} B_st G_t S_t^T (:func:`rk4_weight_coefficients`, one
+    table per joint). The control law needs only What_s^T S_s, i.e.
     A_s What^T S_s + sum_t B_st G_t (S_t . S_s): one read of What per stage, and the k's of
     What (most of the state) are never stored.
 
@@ -197,12 +197,13 @@ def _agent(fw, iw, stage, step, kout, i):
     S_all = _at(fw, iw[I_FOFF + F_S], (4, N, SP))
     G_all = _at(fw, iw[I_FOFF + F_G], (4, N, n))
     G = G_all[stage]
-    rk = _at(fw, iw[I_FOFF + F_RK], (4, 6))
+    rk = _at(fw, iw[I_FOFF + F_RK], (n, 4, 6))
     tau = _at(fw, iw[I_FOFF + F_TAU], (N, n))
     e = _at(fw, iw[I_FOFF + F_E], (N, n))
     r = _at(fw, iw[I_FOFF + F_R], (N, n))
     y = _at(fw, iw[I_FOFF + F_Y], (N, n))
     K = _f(fw, iw, F_K)
+    Gam = _f(fw, iw, F_GAM)
     scratch = _at(fw, iw[I_FOFF + F_Z] + i * (m + 4), (m + 4,))  # this agent's own
     z, D = scratch[:m], scratch[m:]
     Pi = active[i]
@@ -221,7 +222,7 @@ def _agent(fw, iw, stage, step, kout, i):
         if adapt:
             for t in range(stage):
                 gt = _at(fw, oS + (t * N + i) * SP, (m, nodes))
-                prod = rk[stage, 1 + t]
+                prod = 1.0
                 for d in range(m):
                     prod *= dot(gt[d], g[d], nodes)
                 D[t] = prod
@@ -232,15 +233,14 @@ def _agent(fw, iw, stage, step, kout, i):
         S = S_all[stage, i]
         if adapt:
             for t in range(stage):
-                D[t] = rk[stage, 1 + t] * dot(S_all[t, i], S, Pi)
+                D[t] = dot(S_all[t, i], S, Pi)
     agent_errors(i, q, dq, chihat, kchi, par[P_LAM], iw[I_XHAT2] != 0, e, r)
-    A_s = rk[stage, 0]
     for j in range(n):
-        acc = A_s * dot(W[i, j], S, Pi)
+        acc = rk[j, stage, 0] * dot(W[i, j], S, Pi)
         if adapt:
             for t in range(stage):
-                acc += D[t] * G_all[t, i, j]
-            G[i, j] = -par[P_GAMMA] * r[i, j]
+                acc += rk[j, stage, 1 + t] * D[t] * G_all[t, i, j]
+            G[i, j] = -Gam[j] * r[i, j]
         y[i, j] = acc
         tau[i, j] = acc - K[j] * r[i, j]
 
@@ -254,11 +254,10 @@ def _advance_weights(fw, iw):
     W = _at(fw, iw[I_FOFF + F_X] + oW, (N, n, P))
     S_all = _at(fw, iw[I_FOFF + F_S], (4, N, SP))
     G_all = _at(fw, iw[I_FOFF + F_G], (4, N, n))
-    rk = _at(fw, iw[I_FOFF + F_RK], (4, 6))
+    rk = _at(fw, iw[I_FOFF + F_RK], (n, 4, 6))
     lattice = iw[I_KIND] == 0
     nodes = iw[I_NODES]
     oS, oF = iw[I_FOFF + F_S], iw[I_FOFF + F_SFULL]
-    a = rk[0, 5]
     active = _i(iw, J_ACT)
     for i in range(N):
         Pi = active[i]
@@ -270,10 +269,11 @@ def _advance_weights(fw, iw):
         else:
             s0, s1, s2, s3 = S_all[0, i], S_all[1, i], S_all[2, i], S_all[3, i]
         for j in range(n):
-            g0 = rk[1, 5] * G_all[0, i, j]
-            g1 = rk[2, 5] * G_all[1, i, j]
-            g2 = rk[3, 5] * G_all[2, i, j]
-            g3 = rk[3, 4] * G_all[3, i, j]
+            a = rk[j, 0, 5]
+            g0 = rk[j, 1, 5] * G_all[0, i, j]
+            g1 = rk[j, 2, 5] * G_all[1, i, j]
+            g2 = rk[j, 3, 5] * G_all[2, i, j]
+            g3 = rk[j, 3, 4] * G_all[3, i, j]
             w = W[i, j]
             for p in range(Pi):
                 w[p] = a * w[p] + (g0 * s0[p] + g1 * s1[p]) + (g2 * s2[p] + g3 * s3[p])
@@ -523,9 +523,9 @@ def build_workspace(x0: NDArray, N: int, n: int, P: int, *, h: float, gains, net
     else:
         grid, spacing2, inv_scale2 = np.zeros((m, 1)), net.spacing**2, net.inv_scale2
     par = np.zeros(N_PAR)
-    par[[P_H, P_BETA1, P_BETA2, P_LAM, P_GAMMA, P_SIGMA, P_CUTOFF2, P_WIN_LO, P_WIN_HI,
-         P_BOUND, P_SPACING2]] = (
-        h, g.beta1, g.beta2, g.lam, g.Gamma, g.sigma, net.cutoff**2 if kind else 0.0,
+    par[[P_H, P_BETA1, P_BETA2, P_LAM, P_CUTOFF2, P_WIN_LO, P_WIN_HI, P_BOUND,
+         P_SPACING2]] = (
+        h, g.beta1, g.beta2, g.lam, net.cutoff**2 if kind else 0.0,
         window[0], window[1], bound, spacing2)
     oW = state_offsets(N, n)[3]
     SP = grid.size if kind == 0 else P
@@ -535,10 +535,12 @@ def build_workspace(x0: NDArray, N: int, n: int, P: int, *, h: float, gains, net
         "x": x0, "k0": oW, "k1": oW, "k2": oW, "k3": oW, "xs": oW,
         # Stored features per stage and agent: a lattice's factors, or S itself.
         "tau": N * n, "S": 4 * N * SP, "S_full": 4 * P if kind == 0 else 0, "G": 4 * N * n,
-        "rk": rk4_weight_coefficients(h, g.Gamma * g.sigma if adapt else 0.0),
+        "rk": np.stack([rk4_weight_coefficients(h, leak if adapt else 0.0)
+                        for leak in np.broadcast_to(g.Gamma * g.sigma, (n,))]),
         "e": N * n, "r": N * n, "y": N * n, "dxhat": N * m,
         "d2xhat": N * m, "z": N * (m + 4), "par": par,
         "K": np.broadcast_to(np.asarray(g.K, dtype=float), (n,)),
+        "Gam": np.broadcast_to(np.asarray(g.Gamma, dtype=float), (n,)),
         "A0": A0, "chi": leader_rows * m, "grid": grid,
         "inv_eta2": net.inv_eta2, "inv_scale2": inv_scale2, "centers": centers,
         "in_w": graph.in_weight, "W_sum": N * n * P,

@@ -63,7 +63,7 @@ def control_torque(W, S, r, K):
 
 
 def weight_rhs(W, S, r, Gamma, sigma):
-    """What_ij' = -Gamma (S(Z_i) r_ij + sigma What_ij)."""
+    """What_ij' = -Gamma_j (S(Z_i) r_ij + sigma_j What_ij); Gamma, sigma (n,) or scalars."""
     return -Gamma * (S[:, :, None] * r[:, None, :] + sigma * W)
 
 

@@ -276,7 +276,9 @@ def build(cfg: dict[str, Any]) -> Scenario:
                                                            "use 'estimator_derivative'")
     gains = Gains(
         beta1=cfg["estimator"]["beta1"], beta2=cfg["estimator"]["beta2"], lam=c["lambda"],
-        K=_per_joint("controller.K", c["K"], n), Gamma=c["Gamma"], sigma=c["sigma"],
+        K=_per_joint("controller.K", c["K"], n), Gamma=_per_joint("controller.Gamma",
+                                                                    c["Gamma"], n),
+        sigma=_per_joint("controller.sigma", c["sigma"], n),
         use_xhat2=c["reference_velocity"] == "xhat2",
     )
     q_start = leader.reference(leader.chi0)[0]

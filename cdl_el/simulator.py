@@ -48,8 +48,9 @@ class Gains:
         beta1, beta2: Estimator consensus gains [1/s].
         lam: lambda in r = e' + lambda e [1/s].
         K: Diagonal of the feedback gain, (n,) [N m s/rad].
-        Gamma: Adaptation gain.
-        sigma: sigma-modification (leakage) coefficient.
+        Gamma: Adaptation gain per joint (n,) (joint j's column of What).
+        sigma: sigma-modification (leakage) coefficient per joint (n,); the weights of
+            joint j leak at the rate Gamma_j sigma_j [1/s].
         use_xhat2: Reference velocity variant: xhat_i2 instead of d/dt xhat_i1.
     """
 
@@ -57,8 +58,8 @@ class Gains:
     beta2: float
     lam: float
     K: NDArray
-    Gamma: float
-    sigma: float
+    Gamma: NDArray
+    sigma: NDArray
     use_xhat2: bool = False
 
 

@@ -10,7 +10,8 @@ from cdl_el.rbf import LatticeRBF, gaussian_features
 
 
 def test_control_law_matches_equations():
-    """tau = W^T S(q, dq) - K r, r = dq - (v - lambda e), W' = -Gamma (S r^T + sigma W)."""
+    """tau = W^T S(q, dq) - K r, r = dq - (v - lambda e), W_j' = -Gamma_j (S r_j + sigma_j W_j)
+    with a different Gamma and sigma per joint."""
     rng = np.random.default_rng(3)
     N, n = 3, 2
     net = LatticeRBF(2 * n)
@@ -19,7 +20,7 @@ def test_control_law_matches_equations():
     chihat, dchihat = rng.normal(size=(N, 2 * n)), rng.normal(size=(N, 2 * n))
     W = rng.normal(size=(N, n, P))
     K = np.array([10.0, 7.0])
-    lam, Gamma, sigma = 2.0, 10.0, 1e-3
+    lam, Gamma, sigma = 2.0, np.array([10.0, 4.0]), np.array([1e-3, 5e-3])
     for use_xhat2 in (False, True):
         out = {k: np.zeros((N, n)) for k in ("tau", "e", "r", "y")}
         S, dW = np.zeros((N, P)), np.zeros((N, n, P))
@@ -37,8 +38,8 @@ def test_control_law_matches_equations():
             np.testing.assert_allclose(out["e"][i], e)
             np.testing.assert_allclose(out["r"][i], r)
             np.testing.assert_allclose(out["tau"][i], W[i] @ s - K * r, rtol=1e-12)
-            np.testing.assert_allclose(dW[i], -Gamma * (np.outer(r, s) + sigma * W[i]),
-                                       rtol=1e-12)
+            np.testing.assert_allclose(
+                dW[i], -Gamma[:, None] * (np.outer(r, s) + sigma[:, None] * W[i]), rtol=1e-12)
 
 
 def test_frozen_weights_do_not_adapt():
@@ -51,6 +52,7 @@ def test_frozen_weights_do_not_adapt():
     network_features(np.zeros((1, 1)), np.zeros((1, 1)), 0, net.grid, net.inv_eta2,
                      np.zeros((1, 1, 2)), active, 0.0, S)
     control_law(np.zeros((1, 1)), np.zeros((1, 1)), np.zeros((1, 2)), np.zeros((1, 2)), W,
-                S, active, 2.0, np.array([10.0]), 10.0, 1e-3, False, False, tau, dW, e, r, y)
+                S, active, 2.0, np.array([10.0]), np.array([10.0]), np.array([1e-3]), False,
+                False, tau, dW, e, r, y)
     assert np.all(dW == 0)
     assert tau[0, 0] == pytest.approx(S.sum(), rel=1e-14)
