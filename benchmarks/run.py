@@ -85,8 +85,8 @@ def _simulate(raw: dict, evaluate: bool = True) -> tuple[dict, object, object]:
     from cdl_el.results import evaluate as evaluate_run
     from cdl_el.scenario import build
 
-    cfg = config.validate(raw, REPO)
-    scn = build(cfg)
+    scn = build(config.validate(raw, REPO))
+    cfg = scn.config
     sim = cfg["simulation"]
     # Warm-up: load the compiled kernels outside the timed region.
     scn.closed_loop().run(20 * sim["dt"], sim["dt"], scn.record_every)

@@ -23,7 +23,7 @@ from .errors import CdlError, ConfigError
 
 VERBS = ("run", "robots", "play")
 
-EXIT_OK, EXIT_INPUT, EXIT_DIVERGED, EXIT_INTERRUPTED = 0, 2, 3, 130
+EXIT_OK, EXIT_INPUT, EXIT_DIVERGED, EXIT_NOT_CONVERGED, EXIT_INTERRUPTED = 0, 2, 3, 4, 130
 
 
 def _run_parser() -> argparse.ArgumentParser:
@@ -44,7 +44,10 @@ def _run_parser() -> argparse.ArgumentParser:
     p.add_argument("--robot", metavar="NAME",
                    help="use N copies of an example-robot-data arm ('cdl-el robots' lists them)")
     p.add_argument("--agents", type=int, metavar="N",
-                   help="number of agents (with --urdf or --robot)")
+                   help="number of agents (with --urdf or --robot; default 5)")
+    p.add_argument("--chain", metavar="ROOT:TIP",
+                   help="only the joints between these two links are the arm; every other "
+                        "movable joint is locked (one arm of a bigger robot)")
     p.add_argument("--heterogeneity", type=float, metavar="F",
                    help="scale each agent's link masses/inertias by factors in [1-F, 1+F]")
     p.add_argument("--seed", type=int, metavar="S", help="seed for the heterogeneity draw")
@@ -90,6 +93,8 @@ def _apply_cli(raw: dict[str, Any], args: argparse.Namespace) -> None:
         raise ConfigError("--robot", "give either --urdf or --robot, not both")
     if args.heterogeneity is not None:
         robots["heterogeneity"] = args.heterogeneity
+    if args.chain is not None:
+        robots["chain"] = args.chain
     if args.seed is not None:
         raw.setdefault("simulation", {})["seed"] = args.seed
     if args.urdf is not None or args.robot is not None:
@@ -112,9 +117,14 @@ def _apply_cli(raw: dict[str, Any], args: argparse.Namespace) -> None:
             "leader"].get("A0") is not None:
         # Another arm may have another DOF: keep the config's explicit leader only if it fits
         # (checked later); else fall back to the periodic leader around the arm's ready pose.
-        from .robots import load_robot, load_urdf
+        from .robots import ROBOTS, load_urdf, parse_chain, robot_urdf_path
 
-        arm = load_urdf(args.urdf) if args.urdf is not None else load_robot(args.robot)
+        path = args.urdf if args.urdf is not None else robot_urdf_path(args.robot)
+        chain = robots.get("chain")
+        arm = load_urdf(path, lock=robots.get("lock_pattern", config_mod.DEFAULT_LOCK_PATTERN)
+                        or None, lock_values=robots.get("lock"),
+                        chain=parse_chain(chain) if chain is not None else (
+                            ROBOTS[args.robot].chain if args.robot is not None else None))
         if len(raw["leader"]["A0"]) != 2 * arm.dof:
             for key in ("A0", "chi0"):
                 raw["leader"].pop(key, None)
@@ -139,6 +149,18 @@ def _apply_cli(raw: dict[str, Any], args: argparse.Namespace) -> None:
         if args.controller == "pd":
             raise ConfigError("--reuse", "cannot be combined with --controller pd")
         raw.setdefault("controller", {})["mode"] = "frozen"
+
+
+def _urdf_robot_name(path: Path) -> str:
+    """The ``<robot name>`` of a URDF file, else the file's stem (a scenario name only; the
+    file itself is read and checked when the robots are loaded)."""
+    import xml.etree.ElementTree as ET
+
+    try:
+        name = ET.parse(path).getroot().get("name")
+    except (ET.ParseError, OSError):
+        name = None
+    return name or Path(path).stem
 
 
 def _default_out(scenario: str) -> Path:
@@ -196,11 +218,19 @@ def run(args: argparse.Namespace) -> int:
     from .results import evaluate, load_learned_models, partial_path, write_run
     from .scenario import build
 
-    cfg_path = _resolve_config_path(args.config)
-    raw = config_mod.read_raw(cfg_path)
+    if args.config is None and (args.urdf is not None or args.robot is not None):
+        # An arm on its own: the generic arm scenario, named after the arm, designed from
+        # its URDF (not the paper's 2-DOF config and gains).
+        raw = config_mod.arm_preset(args.robot if args.robot is not None else
+                                    _urdf_robot_name(args.urdf), args.agents)
+        base_dir = Path.cwd()
+    else:
+        cfg_path = _resolve_config_path(args.config)
+        raw = config_mod.read_raw(cfg_path)
+        base_dir = cfg_path.parent
     _apply_cli(raw, args)
-    cfg = config_mod.validate(raw, base_dir=cfg_path.parent)
-    scn = build(cfg)
+    scn = build(config_mod.validate(raw, base_dir=base_dir))
+    cfg = scn.config
     mode = cfg["controller"]["mode"]
     W0 = None
     centers0 = None
@@ -261,6 +291,9 @@ def run(args: argparse.Namespace) -> int:
     if res.status == "interrupted":
         sys.stderr.write(f"cdl-el: {res.message}; partial results kept in {out}\n")
         return EXIT_INTERRUPTED
+    if ev.metrics["status"] == "not_converged":
+        sys.stderr.write(f"cdl-el: {ev.metrics['message']}; results kept in {out}\n")
+        return EXIT_NOT_CONVERGED
     return EXIT_OK
 
 

@@ -31,6 +31,12 @@ else:  # pragma: no cover
 
 #: Name of the bundled paper scenario.
 DEFAULT_SCENARIO = "paper_2dof"
+#: The value of a key the design step (:mod:`cdl_el.design`) resolves from the arm's nominal
+#: description; the default of every designable key.
+AUTO = "auto"
+#: Joint names matching this belong to a hand or gripper, not to the arm: such a joint and
+#: everything it moves are locked by default (``robots.lock_pattern``).
+DEFAULT_LOCK_PATTERN = r"(finger|gripper|hand|knuckle|thumb|palm|jaw)"
 
 # --- value checkers -----------------------------------------------------------------------
 Checker = Callable[[str, Any], Any]
@@ -239,14 +245,15 @@ SCHEMA: dict[str, dict[str, tuple[Checker, Any]]] = {
         "heterogeneity": (real(0.0, 0.95), 0.0),
         "payload": (real(0.0), 0.0),
         "lock": (joint_table(), None),
-        "lock_pattern": (string(), r"(finger|gripper|hand_joint)"),
+        "lock_pattern": (string(), DEFAULT_LOCK_PATTERN),
+        "chain": (string(), None),
     },
     "leader": {
         "A0": (matrix(), None),
         "chi0": (vector(), None),
         "nominal": (or_literal(vector(), "ready"), "ready"),
-        "amplitude": (real_or_list(0.0, strict_lo=True), 0.4),
-        "frequency": (real(0.0, strict_lo=True), 1.0),
+        "amplitude": (or_literal(real_or_list(0.0, strict_lo=True), AUTO), AUTO),
+        "frequency": (or_literal(real(0.0, strict_lo=True), AUTO), AUTO),
         "harmonics": (int_list(1), None),
         "phase": (vector(), None),
     },
@@ -256,14 +263,14 @@ SCHEMA: dict[str, dict[str, tuple[Checker, Any]]] = {
     "estimator": {
         "beta1": (real(0.0, strict_lo=True), 1.0),
         "beta2": (real(0.0, strict_lo=True), 1.0),
-        "initial": (string(("zero", "own_position")), "zero"),
+        "initial": (string((AUTO, "zero", "own_position")), AUTO),
     },
     "controller": {
         "mode": (string(("adaptive", "frozen", "pd")), "adaptive"),
-        "lambda": (real(0.0, strict_lo=True), 2.0),
-        "K": (real_or_list(0.0, strict_lo=True), 10.0),
-        "Gamma": (real_or_list(0.0, strict_lo=True), 10.0),
-        "sigma": (real_or_list(0.0), 0.001),
+        "lambda": (or_literal(real(0.0, strict_lo=True), AUTO), AUTO),
+        "K": (or_literal(real_or_list(0.0, strict_lo=True), AUTO), AUTO),
+        "Gamma": (or_literal(real_or_list(0.0, strict_lo=True), AUTO), AUTO),
+        "sigma": (or_literal(real_or_list(0.0), AUTO), AUTO),
         "reference_velocity": (string(("estimator_derivative", "xhat2")), "estimator_derivative"),
     },
     "network": {
@@ -272,9 +279,9 @@ SCHEMA: dict[str, dict[str, tuple[Checker, Any]]] = {
         "lower": (or_literal(real_or_list(), "orbit"), "orbit"),
         "upper": (or_literal(real_or_list(), "orbit"), "orbit"),
         "margin": (real(0.0), 0.2),
-        "eta": (real_or_list(0.0, strict_lo=True), 0.8),
+        "eta": (or_literal(real_or_list(0.0, strict_lo=True), AUTO), AUTO),
         "width": (real(0.0, strict_lo=True), 1.5),
-        "spacing": (real(0.0, strict_lo=True), 0.3),
+        "spacing": (or_literal(real(0.0, strict_lo=True), AUTO), AUTO),
         "max_neurons": (integer(1), 1000),
         "cutoff": (real(0.0, strict_lo=True), 4.0),
         "scale": (or_literal(real_or_list(0.0, strict_lo=True), "orbit"), "orbit"),
@@ -285,7 +292,7 @@ SCHEMA: dict[str, dict[str, tuple[Checker, Any]]] = {
     },
     "simulation": {
         "duration": (real(0.0, strict_lo=True), 300.0),
-        "dt": (real(0.0, strict_lo=True), 1e-3),
+        "dt": (or_literal(real(0.0, strict_lo=True), AUTO), AUTO),
         "record_rate": (real(0.0, strict_lo=True), 100.0),
         "seed": (integer(0), 0),
         "divergence_bound": (real(0.0, strict_lo=True), 1e3),
@@ -296,6 +303,7 @@ SCHEMA: dict[str, dict[str, tuple[Checker, Any]]] = {
     "metrics": {
         "settling_threshold": (real(0.0, strict_lo=True), 1e-3),
         "transient": (real(0.0), 50.0),
+        "tolerance": (real(0.0, strict_lo=True), 0.05),
     },
 }
 
@@ -367,7 +375,15 @@ def _check_consistency(cfg: dict[str, Any]) -> None:
     if (cfg["leader"]["A0"] is None) != (cfg["leader"]["chi0"] is None):
         raise ConfigError("leader.A0", "give both leader.A0 and leader.chi0, or neither (a "
                                        "periodic leader from leader.nominal/amplitude/frequency)")
+    check_timing(cfg)
+
+
+def check_timing(cfg: dict[str, Any]) -> None:
+    """The step fits the record period and the duration (skipped while dt is "auto"; the
+    design step resolves it and checks again)."""
     sim = cfg["simulation"]
+    if sim["dt"] == AUTO:
+        return
     stride = 1.0 / (sim["record_rate"] * sim["dt"])
     if stride < 1 - 1e-9 or abs(stride - round(stride)) > 1e-6 * stride:
         raise ConfigError("simulation.record_rate", f"1 / (record_rate * dt) = {stride:g} "
@@ -384,6 +400,25 @@ def _check_consistency(cfg: dict[str, Any]) -> None:
 def load(path: str | Path) -> dict[str, Any]:
     """Read and validate a TOML config file."""
     return validate(read_raw(path), base_dir=Path(path).parent)
+
+
+#: Agents of an arm scenario when --agents is not given.
+ARM_AGENTS = 5
+
+
+def arm_preset(arm: str, agents: int | None = None) -> dict[str, Any]:
+    """The raw config of the generic arm scenario (``--urdf`` / ``--robot`` without CONFIG):
+    ``agents`` copies of one arm following a periodic leader around its ready pose, with
+    every designable key left "auto" (gains, step, leader, network, estimator start), so the
+    design step (:mod:`cdl_el.design`) fills them in from the arm's URDF."""
+    name = re.sub(r"[^A-Za-z0-9_.-]+", "_", arm).strip("._") or "arm"
+    count = ARM_AGENTS if agents is None else agents
+    return {
+        "scenario": {"name": name,
+                     "description": f"{count} {arm} arms, gains, step, leader and network "
+                                    "designed from the URDF"},
+        "robots": {"agents": count},
+    }
 
 
 def bundled_config_path(name: str = DEFAULT_SCENARIO) -> Path:

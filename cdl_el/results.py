@@ -164,14 +164,18 @@ def evaluate(scn: Scenario, res: SimulationResult, mode: str) -> Evaluation:
         return max(vals) if vals else None
 
     settle = [a["estimator_settling_time"] for a in agents]
+    status, message = res.status, res.message
+    if status == "completed" and after.any():
+        status, message = verdict(scn, res, track, after, agents)
     metrics = {
         "format_version": METRICS_FORMAT_VERSION,
-        "status": res.status,
-        "message": res.message,
+        "status": status,
+        "message": message,
         "scenario": cfg["scenario"]["name"],
         "mode": mode,
         "agents": agents,
         "summary": {
+            "tolerance": mcfg["tolerance"],
             "estimator_settling_time_max": (None if any(s is None for s in settle)
                                             else max(settle)),
             "tracking_error_max_after_transient": worst("tracking_error_max_after_transient"),
@@ -194,6 +198,52 @@ def evaluate(scn: Scenario, res: SimulationResult, mode: str) -> Evaluation:
         "command": sys.argv,
     }
     return Evaluation(traj, metrics, models, orbit)
+
+
+def verdict(scn: Scenario, res: SimulationResult, track: NDArray, after: NDArray,
+            agents: list[dict[str, Any]]) -> tuple[str, str]:
+    """``("completed", "")``, or ``("not_converged", why)`` when the worst tracking error
+    after ``metrics.transient`` exceeds ``metrics.tolerance``.
+
+    The message names the worst agent and joint, and the likely cause, from what the run
+    recorded: an estimator that never settled, a network that ran out of neurons (the arm
+    left the orbit), an error that was still shrinking at the end (too short), or a steady
+    error (feedback too weak to hold the arm until the network has learned).
+    """
+    cfg = scn.config
+    tol = cfg["metrics"]["tolerance"]
+    worst = track[after].max(axis=0)
+    i = int(np.argmax(worst))
+    if worst[i] <= tol:
+        return "completed", ""
+    k = int(np.nonzero(after)[0][np.argmax(track[after, i])])
+    e = res.q[k, i] - scn.leader.reference(_leader_states(scn.leader, res.t[k:k + 1]))[0][0]
+    j = int(np.argmax(np.abs(e)))
+    joint = scn.robots[i].joint_names[j]
+    entry = agents[i]
+    net = scn.network
+    end_error = float(track[-1, i])
+    K = scn.gains.K[j]
+    weak = (f"the feedback is too weak to hold the arm while the network learns; raise "
+            f"controller.K on joint {j + 1} (now {K:.3g}) or controller.Gamma")
+    full = net.kind == "trajectory" and entry.get("active_neurons") == net.max_neurons
+    if entry["estimator_settling_time"] is None:
+        cause = ("its estimator never settled on the leader (check graph.edges and "
+                 "estimator.beta1/beta2)")
+    elif end_error <= tol:
+        cause = (f"the error was back to {end_error:.3g} rad at the end: a slow transient; "
+                 "run longer or raise metrics.transient")
+    elif worst[i] > 1.0:
+        cause = f"the arm collapsed (an error of {worst[i]:.3g} rad): {weak}"
+    elif full:
+        cause = (f"its network is full ({net.max_neurons} neurons): the arm left the orbit "
+                 "during the transient; raise network.max_neurons or soften the start")
+    else:
+        cause = f"a steady error ({end_error:.3g} rad at the end): {weak}"
+    return "not_converged", (
+        f"not converged: agent {i + 1}'s tracking error reached {worst[i]:.3g} rad after "
+        f"t = {res.t[np.argmax(after)]:g} s (tolerance metrics.tolerance = {tol:g}), worst "
+        f"on joint {j + 1} '{joint}'; likely cause: {cause}")
 
 
 def partial_path(out: Path) -> Path:

@@ -25,10 +25,8 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 
+from .config import DEFAULT_LOCK_PATTERN
 from .errors import RobotError
-
-#: Joint names matching this are not part of the arm and are locked by default.
-DEFAULT_LOCK_PATTERN = r"(finger|gripper|hand_joint)"
 
 
 @dataclass(frozen=True)
@@ -40,11 +38,14 @@ class RobotSpec:
         ready: A nominal ("ready") pose of the arm's unlocked joints [rad], or None for the
             middle of the joint range (neutral where unlimited).
         description: One line for ``cdl-el robots``.
+        chain: ``(root_link, tip_link)``: only the joints between them are the arm, every
+            other movable joint is locked (one arm of a bigger robot); None: the whole URDF.
     """
 
     urdf: str
     ready: tuple[float, ...] | None = None
     description: str = ""
+    chain: tuple[str, str] | None = None
 
 
 ROBOTS: dict[str, RobotSpec] = {
@@ -54,13 +55,17 @@ ROBOTS: dict[str, RobotSpec] = {
                      (0.0, -1.2, 1.2, -1.57, -1.57, 0.0), "Universal Robots UR5, 6 DOF"),
     "ur10": RobotSpec("ur_description/urdf/ur10_robot.urdf",
                       (0.0, -1.2, 1.2, -1.57, -1.57, 0.0), "Universal Robots UR10, 6 DOF"),
+    "ur5_gripper": RobotSpec("ur_description/urdf/ur5_gripper.urdf",
+                             (0.0, -1.2, 1.2, -1.57, -1.57, 0.0),
+                             "Universal Robots UR5 with a gripper body, 6 DOF"),
     "panda": RobotSpec("panda_description/urdf/panda.urdf",
                        (0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785),
                        "Franka Emika Panda, 7 DOF (fingers locked)"),
     "z1": RobotSpec("z1_description/urdf/z1.urdf", (0.0, 1.0, -1.0, 0.0, 0.0, 0.0),
                     "Unitree Z1, 6 DOF (gripper locked)"),
+    # Shoulder lifted off the vertical: at q2 = 0 joints 1 and 3 are coaxial (singular).
     "xarm7": RobotSpec("xarm_description/urdf/xarm7.urdf",
-                       (0.0, 0.0, 0.0, 1.0, 0.0, 1.0, 0.0), "UFactory xArm7, 7 DOF"),
+                       (0.0, 0.5, 0.0, 1.2, 0.0, 1.0, 0.0), "UFactory xArm7, 7 DOF"),
     "so100": RobotSpec("so_arm_description/urdf/so100.urdf", None,
                        "SO-ARM100, 5 DOF (gripper locked)"),
     "so101": RobotSpec("so_arm_description/urdf/so101.urdf", None,
@@ -72,6 +77,21 @@ ROBOTS: dict[str, RobotSpec] = {
         "planar double pendulum with continuous joints, 2 DOF"),
     "kinova": RobotSpec("kinova_description/robots/kinova.urdf", None,
                         "Kinova Jaco2 6 DOF (three continuous joints)"),
+    "asr_twodof": RobotSpec("asr_twodof_description/urdf/TwoDofs.urdf", None,
+                            "ASR two-DOF planar arm, 2 DOF"),
+    "finger_edu": RobotSpec("finger_edu_description/robots/finger_edu.urdf", None,
+                            "TriFinger Edu finger, 3 DOF"),
+    "talos_left_arm": RobotSpec("talos_data/robots/talos_left_arm.urdf", None,
+                                "PAL Talos left arm, 6 DOF (gripper locked)"),
+    "baxter_left": RobotSpec("baxter_description/urdf/baxter.urdf", None,
+                             "Rethink Baxter left arm s0..w2, 7 DOF (rest of the robot "
+                             "locked)", chain=("left_arm_mount", "left_wrist")),
+    "baxter_right": RobotSpec("baxter_description/urdf/baxter.urdf", None,
+                              "Rethink Baxter right arm s0..w2, 7 DOF (rest of the robot "
+                              "locked)", chain=("right_arm_mount", "right_wrist")),
+    "tiago_arm": RobotSpec("tiago_description/robots/tiago.urdf", None,
+                           "PAL TIAGo arm arm_1..arm_7, 7 DOF (base, torso, head and hand "
+                           "locked)", chain=("torso_lift_link", "arm_7_link")),
 }
 
 
@@ -161,7 +181,10 @@ class Robot:
                                  f"has {self.dof} joints")
             return q
         lo, hi = self.angle_limits()
-        mid = np.where(np.isfinite(lo) & np.isfinite(hi), 0.5 * (lo + hi), 0.0)
+        bounded = np.isfinite(lo) & np.isfinite(hi)
+        # Only bounded joints are averaged: -inf + inf would warn (and is not used).
+        mid = np.zeros(self.dof)
+        mid[bounded] = 0.5 * (lo[bounded] + hi[bounded])
         return mid
 
 
@@ -185,9 +208,82 @@ def _check_structure(root: ET.Element, where: str) -> None:
             children[link] = jname
 
 
+_MOVABLE = ("revolute", "continuous", "prismatic")
+
+
+def _locked_set(root: ET.Element, where: str, pattern: str | None,
+                chain: tuple[str, str] | None) -> set[str]:
+    """The movable joints that are not part of the arm.
+
+    * ``chain = (root_link, tip_link)``: every movable joint off the path between them.
+    * Otherwise the hand: joints whose name matches ``pattern``, and everything they move
+      (the joints below their child link). If that would leave no
+      joint at all, the URDF is itself the "hand" (a finger robot) and the pattern is not
+      applied.
+    * Always: a joint with ``<mimic>`` is never an independent DOF, so it is locked, with
+      its drive joint and everything they move (a gripper's drive joint and knuckles).
+    """
+    joints = root.findall("joint")
+    movable = {j.get("name", ""): j for j in joints if j.get("type") in _MOVABLE}
+    by_child = {j.find("child").get("link", ""): j for j in joints if j.find("child") is not None}
+    below: dict[str, list[ET.Element]] = {}
+    for j in joints:
+        parent = j.find("parent")
+        if parent is not None:
+            below.setdefault(parent.get("link", ""), []).append(j)
+
+    def moved_by(joint: ET.Element) -> set[str]:
+        """The joint itself and every movable joint in the subtree of its child link."""
+        out, stack = set(), [joint]
+        while stack:
+            j = stack.pop()
+            if j.get("type") in _MOVABLE:
+                out.add(j.get("name", ""))
+            child = j.find("child")
+            stack.extend(below.get(child.get("link", "") if child is not None else "", []))
+        return out
+
+    mimic: set[str] = set()
+    for j in movable.values():
+        m = j.find("mimic")
+        if m is not None:
+            mimic |= moved_by(j)
+            driver = movable.get(m.get("joint", ""))
+            if driver is not None:
+                mimic |= moved_by(driver)
+    if chain is not None:
+        links = {link.get("name", "") for link in root.findall("link")}
+        for which, link in zip(("root", "tip"), chain, strict=True):
+            if link not in links:
+                raise RobotError(f"URDF '{where}': robots.chain {which} link '{link}' is not a "
+                                 f"link of this URDF (it has {len(links)} links, e.g. "
+                                 f"{', '.join(sorted(links)[:8])})")
+        path, link = set(), chain[1]
+        while link != chain[0]:
+            j = by_child.get(link)
+            if j is None:
+                raise RobotError(f"URDF '{where}': robots.chain tip link '{chain[1]}' does not "
+                                 f"hang below root link '{chain[0]}'; give ROOT:TIP along one "
+                                 "branch of the tree")
+            if j.get("type") in _MOVABLE:
+                path.add(j.get("name", ""))
+            link = j.find("parent").get("link", "")
+        return (set(movable) - path) | mimic
+    hand: set[str] = set()
+    if pattern:
+        for name, j in movable.items():
+            if re.search(pattern, name, re.IGNORECASE):
+                hand |= moved_by(j)
+        if not set(movable) - hand - mimic:
+            hand = set()
+    return hand | mimic
+
+
 def _lock_joints(root: ET.Element, where: str, pattern: str | None,
-                 values: dict[str, float]) -> dict[str, float]:
-    """Turn the locked joints of the URDF tree into fixed joints at their locked value.
+                 values: dict[str, float], chain: tuple[str, str] | None = None
+                 ) -> dict[str, float]:
+    """Turn the locked joints of the URDF tree (:func:`_locked_set`, and every joint named
+    in ``values``) into fixed joints at their locked value.
 
     Editing the URDF (rather than Pinocchio's reduced model) keeps every frame name
     unique and gives visuals and dynamics the same locked pose. A revolute joint locked at
@@ -195,14 +291,15 @@ def _lock_joints(root: ET.Element, where: str, pattern: str | None,
     ``origin * Trans(axis v)``. Default value: 0, or the lower limit if 0 is outside.
     """
     movable = {j.get("name", ""): j for j in root.findall("joint")
-               if j.get("type") in ("revolute", "continuous", "prismatic")}
+               if j.get("type") in _MOVABLE}
     for name in values:
         if name not in movable:
             raise RobotError(f"URDF '{where}': cannot lock joint '{name}', which is not a "
                              f"movable joint; movable joints: {', '.join(movable)}")
+    to_lock = _locked_set(root, where, pattern, chain) | set(values)
     locked: dict[str, float] = {}
     for name, joint in movable.items():
-        if not (name in values or (pattern and re.search(pattern, name, re.IGNORECASE))):
+        if name not in to_lock:
             continue
         limit = joint.find("limit")
         lower = float(limit.get("lower", 0.0)) if limit is not None else 0.0
@@ -243,16 +340,26 @@ def load_urdf_text(
     lock: str | None = DEFAULT_LOCK_PATTERN,
     lock_values: dict[str, float] | None = None,
     package_dirs: list[str] | None = None,
+    chain: tuple[str, str] | None = None,
 ) -> Robot:
     """Build a fixed-base arm from URDF text (see :func:`load_urdf`)."""
     try:
         root = ET.fromstring(text)
     except ET.ParseError as exc:
-        raise RobotError(f"URDF file '{where}' is not well-formed XML: {exc}") from None
+        # Attributes of tools such as Drake (drake:...) often come without their namespace
+        # declaration; Pinocchio ignores them, so declare the prefixes and read on.
+        declared = _declare_prefixes(text) if "unbound prefix" in str(exc) else None
+        if declared is None:
+            raise RobotError(f"URDF file '{where}' is not well-formed XML: {exc}") from None
+        text = declared
+        try:
+            root = ET.fromstring(text)
+        except ET.ParseError as exc2:
+            raise RobotError(f"URDF file '{where}' is not well-formed XML: {exc2}") from None
     if root.tag != "robot":
         raise RobotError(f"URDF file '{where}' has root element <{root.tag}>, expected <robot>")
     _check_structure(root, f"URDF '{where}'")
-    locked = _lock_joints(root, where, lock, dict(lock_values or {}))
+    locked = _lock_joints(root, where, lock, dict(lock_values or {}), chain)
     if locked:
         text = ET.tostring(root, encoding="unicode")
     try:
@@ -274,18 +381,44 @@ def load_urdf_text(
                  package_dirs=list(package_dirs or []))
 
 
+def _declare_prefixes(text: str) -> str | None:
+    """``text`` with a namespace declaration added to the root element for every prefix it
+    uses without declaring (None if there is none to add)."""
+    used = set(re.findall(r"[\s<]([A-Za-z_][\w.-]*):[A-Za-z_][\w.-]*\s*=?", text))
+    declared = set(re.findall(r"xmlns:([A-Za-z_][\w.-]*)\s*=", text))
+    missing = sorted(used - declared - {"xmlns", "xml", "http", "https", "package", "file"})
+    match = re.search(r"<robot\b", text)
+    if not missing or match is None:
+        return None
+    decl = "".join(f' xmlns:{p}="urn:cdl-el:undeclared:{p}"' for p in missing)
+    return text[: match.end()] + decl + text[match.end():]
+
+
+def parse_chain(text: str | None) -> tuple[str, str] | None:
+    """``"ROOT:TIP"`` (two link names) as a tuple; None stays None."""
+    if text is None:
+        return None
+    parts = text.split(":")
+    if len(parts) != 2 or not all(p.strip() for p in parts):
+        raise RobotError(f"robots.chain must be 'ROOT_LINK:TIP_LINK', got '{text}'")
+    return parts[0].strip(), parts[1].strip()
+
+
 def load_urdf(
     path: str | Path,
     *,
     lock: str | None = DEFAULT_LOCK_PATTERN,
     lock_values: dict[str, float] | None = None,
+    chain: tuple[str, str] | None = None,
 ) -> Robot:
     """Load a fixed-base serial arm from ``path``.
 
     Args:
         path: URDF file.
-        lock: Regular expression; joints whose name matches are locked (None: lock none).
+        lock: Regular expression; joints whose name or child link matches are locked with
+            everything they move (a hand; None: lock none). Mimic joints are always locked.
         lock_values: Joint name -> locked value [rad or m] (locks that joint too).
+        chain: ``(root_link, tip_link)``: only the joints between them stay movable.
 
     Raises:
         RobotError: the file is missing, is not valid XML/URDF, has a floating base or a
@@ -299,10 +432,10 @@ def load_urdf(
     with contextlib.suppress(RobotError):  # meshes of example-robot-data, when installed
         dirs.append(str(example_robot_data_share()))
     return load_urdf_text(text, str(path), path, lock=lock, lock_values=lock_values,
-                          package_dirs=dirs)
+                          package_dirs=dirs, chain=chain)
 
 
 def load_robot(name: str, *, lock_values: dict[str, float] | None = None) -> Robot:
     """An arm of example-robot-data by name (``cdl-el robots`` lists them)."""
-    return load_urdf(robot_urdf_path(name), lock_values=lock_values)
+    return load_urdf(robot_urdf_path(name), lock_values=lock_values, chain=ROBOTS[name].chain)
 

@@ -6,19 +6,24 @@ one initial condition per agent, per-joint gains of length n.
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
+from . import config as config_mod
+from . import design
+from .config import AUTO
 from .errors import ConfigError, RobotError
 from .graph import Graph, default_edges
 from .heterogeneity import scale_urdf
 from .leader import Leader, default_harmonics, periodic_leader
 from .plant import Plant
 from .rbf import LatticeRBF, TrajectoryRBF
-from .robots import ROBOTS, Robot, load_urdf, load_urdf_text, robot_urdf_path
+from .robots import ROBOTS, Robot, load_urdf, load_urdf_text, parse_chain, robot_urdf_path
 from .simulator import ClosedLoop, Gains
 
 
@@ -151,8 +156,10 @@ def _check_step_size(plant: Plant, K: np.ndarray, q0: np.ndarray, dt: float) -> 
                 f"or less (stiffest joints: {names})")
 
 
-def _load_robots(cfg: dict[str, Any]) -> tuple[list[Robot], list[tuple[float, ...] | None]]:
-    """One Robot per agent, varied by robots.heterogeneity/payload with simulation.seed."""
+def _load_robots(cfg: dict[str, Any]) -> tuple[list[Robot], list[tuple[float, ...] | None],
+                                               list[Robot]]:
+    """One Robot per agent, varied by robots.heterogeneity/payload with simulation.seed, the
+    ready poses, and the distinct nominal arms (as given, for the design step)."""
     rc = cfg["robots"]
     N = rc["agents"]
     if rc["urdf"] is not None:
@@ -164,8 +171,10 @@ def _load_robots(cfg: dict[str, Any]) -> tuple[list[Robot], list[tuple[float, ..
     for src in sources:
         if src not in base:
             path = Path(src[1]) if src[0] == "urdf" else robot_urdf_path(src[1])
+            chain = parse_chain(rc["chain"]) if rc["chain"] is not None else (
+                ROBOTS[src[1]].chain if src[0] == "name" else None)
             base[src] = load_urdf(path, lock=rc["lock_pattern"] or None,
-                                  lock_values=rc["lock"])
+                                  lock_values=rc["lock"], chain=chain)
     vary = rc["heterogeneity"] > 0 or rc["payload"] > 0
     rng = np.random.default_rng(cfg["simulation"]["seed"])
     robots, ready = [], []
@@ -181,7 +190,7 @@ def _load_robots(cfg: dict[str, Any]) -> tuple[list[Robot], list[tuple[float, ..
             robot.locked = locked
             robot.parameters.update(params)
         robots.append(robot)
-    return robots, ready
+    return robots, ready, list(base.values())
 
 
 def _leader(cfg: dict[str, Any], robot: Robot, ready: tuple[float, ...] | None,
@@ -199,7 +208,11 @@ def _leader(cfg: dict[str, Any], robot: Robot, ready: tuple[float, ...] | None,
         return Leader(A0, lc["chi0"])
     nominal = (robot.nominal(ready) if lc["nominal"] == "ready"
                else _per_joint("leader.nominal", lc["nominal"], n))
-    amplitude = _per_joint("leader.amplitude", lc["amplitude"], n)
+    auto_amplitude = lc["amplitude"] == AUTO
+    if lc["frequency"] == AUTO:
+        lc["frequency"] = design.FREQUENCY
+    amplitude = _per_joint("leader.amplitude", design.AMPLITUDE if auto_amplitude
+                           else lc["amplitude"], n)
     if lc["harmonics"] is None:
         harmonics = default_harmonics(n).astype(float)
         amplitude = amplitude / harmonics  # the same velocity amplitude on every joint
@@ -213,7 +226,11 @@ def _leader(cfg: dict[str, Any], robot: Robot, ready: tuple[float, ...] | None,
         raise ConfigError("leader.nominal", f"joint {bad + 1} ({robot.joint_names[bad]}) is "
                                             f"at or beyond its limits [{lo[bad]:g}, "
                                             f"{hi[bad]:g}]")
-    amplitude = np.minimum(amplitude, 0.8 * room)  # stay inside the joint limits
+    if auto_amplitude:  # inside the position limits and below half the speed limits
+        amplitude = design.leader_amplitude(robot, nominal, amplitude, lc["frequency"],
+                                            harmonics)
+    else:
+        amplitude = np.minimum(amplitude, 0.8 * room)  # stay inside the joint limits
     A0, chi0 = periodic_leader(nominal, amplitude, lc["frequency"], harmonics, phase)
     lc["nominal"], lc["amplitude"] = nominal.tolist(), amplitude.tolist()
     lc["harmonics"] = [int(h) for h in harmonics]
@@ -235,6 +252,8 @@ def _network(cfg: dict[str, Any], leader: Leader, n: int) -> LatticeRBF | Trajec
         kind = "lattice" if nc["nodes"] ** dim <= 4096 else "trajectory"
         nc["type"] = kind
     Z = _orbit_Z(leader)
+    if nc["spacing"] == AUTO:
+        nc["spacing"] = TRAJECTORY_SPACING
     if kind == "lattice":
         lo, hi = Z.min(axis=0), Z.max(axis=0)
         pad = nc["margin"] * np.maximum(hi - lo, 1e-3) + 1e-3
@@ -242,9 +261,13 @@ def _network(cfg: dict[str, Any], leader: Leader, n: int) -> LatticeRBF | Trajec
                                                                    nc["lower"], dim)
         upper = hi + pad if nc["upper"] == "orbit" else _per_joint("network.upper",
                                                                    nc["upper"], dim)
-        net = LatticeRBF(dim, nc["nodes"], lower, upper,
-                         _per_joint("network.eta", nc["eta"], dim))
-        nc["lower"], nc["upper"] = net.lower.tolist(), net.upper.tolist()
+        # Width "auto": the lattice spacing per dimension (the paper's 0.8 on 4 nodes over
+        # [-1.2, 1.2]), so neighbouring Gaussians overlap the same way on every axis.
+        eta = ((np.asarray(upper, float) - np.asarray(lower, float)) / (nc["nodes"] - 1)
+               if nc["eta"] == AUTO else _per_joint("network.eta", nc["eta"], dim))
+        net = LatticeRBF(dim, nc["nodes"], lower, upper, eta)
+        nc["lower"], nc["upper"], nc["eta"] = (net.lower.tolist(), net.upper.tolist(),
+                                               net.eta.tolist())
         return net
     if nc["scale"] == "orbit":
         half = 0.5 * (Z.max(axis=0) - Z.min(axis=0))
@@ -257,10 +280,66 @@ def _network(cfg: dict[str, Any], leader: Leader, n: int) -> LatticeRBF | Trajec
                          nc["cutoff"])
 
 
+def _resolve_gains(cfg: dict[str, Any], nominal: list[Robot], leader: Leader,
+                   network: LatticeRBF | TrajectoryRBF, n: int) -> Gains:
+    """Layer-1 and layer-2 gains: explicit values win, "auto" ones are designed from the
+    nominal arms (:mod:`cdl_el.design`); the resolved values are written back into cfg."""
+    c, sim = cfg["controller"], cfg["simulation"]
+    auto = {k for k in ("K", "lambda", "Gamma", "sigma") if c[k] == AUTO}
+    if sim["dt"] == AUTO or auto:
+        Z = _orbit_Z(leader)
+        K, dt, _ = design.design_feedback(nominal, Z[:, :n], 1.0 / sim["record_rate"])
+        if c["K"] == AUTO:
+            c["K"] = _rounded(K)
+        if sim["dt"] == AUTO:
+            sim["dt"] = dt
+            config_mod.check_timing(cfg)
+        K = _per_joint("controller.K", c["K"], n)
+        if c["lambda"] == AUTO:
+            c["lambda"] = design.design_lambda()
+        if "Gamma" in auto or "sigma" in auto:
+            Gamma, sigma = design.design_adaptation(K, design.mean_feature_norm2(network, Z))
+            if c["Gamma"] == AUTO:
+                c["Gamma"] = _rounded(Gamma)
+            if c["sigma"] == AUTO:
+                c["sigma"] = _rounded(sigma)
+    if c["reference_velocity"] == "xhat2" and not np.allclose(
+            leader.A0[:n], np.hstack([np.zeros((n, n)), np.eye(n)])):
+        raise ConfigError("controller.reference_velocity", "'xhat2' needs a leader whose "
+                                                           "x02 = x01' (A0 = [[0, I], ...]); "
+                                                           "use 'estimator_derivative'")
+    if cfg["estimator"]["initial"] == AUTO:
+        # Each agent starts believing the leader is where it stands: no violent start
+        # towards a zero estimate (SPEC section 9).
+        cfg["estimator"]["initial"] = "own_position"
+    return Gains(
+        beta1=cfg["estimator"]["beta1"], beta2=cfg["estimator"]["beta2"], lam=c["lambda"],
+        K=_per_joint("controller.K", c["K"], n),
+        Gamma=_per_joint("controller.Gamma", c["Gamma"], n),
+        sigma=_per_joint("controller.sigma", c["sigma"], n),
+        use_xhat2=c["reference_velocity"] == "xhat2",
+    )
+
+
+def _rounded(x: NDArray) -> list[float]:
+    """Designed values to 4 significant digits: config.toml stays readable, and the run uses
+    exactly what it records."""
+    return [float(f"{v:.4g}") for v in np.asarray(x, dtype=float)]
+
+
+#: Designed allocation distance of a trajectory network (units of network.scale).
+TRAJECTORY_SPACING = 0.3
+
+
 def build(cfg: dict[str, Any]) -> Scenario:
-    """Load the robots and build leader, graph, network and gains; fills defaults into cfg."""
+    """Load the robots and build leader, graph, network and gains.
+
+    ``cfg`` is not modified: the scenario holds a resolved copy (every default and every
+    "auto" value filled in), which is what a run records in config.toml.
+    """
+    cfg = copy.deepcopy(cfg)
     N = cfg["robots"]["agents"]
-    robots, ready = _load_robots(cfg)
+    robots, ready, nominal = _load_robots(cfg)
     plant = Plant(robots)
     n = plant.n
     leader = _leader(cfg, robots[0], ready[0], n)
@@ -268,19 +347,7 @@ def build(cfg: dict[str, Any]) -> Scenario:
         cfg["graph"]["edges"] = [list(e) for e in default_edges(N)]
     graph = Graph(N, cfg["graph"]["edges"])
     network = _network(cfg, leader, n)
-    c = cfg["controller"]
-    if c["reference_velocity"] == "xhat2" and not np.allclose(
-            leader.A0[:n], np.hstack([np.zeros((n, n)), np.eye(n)])):
-        raise ConfigError("controller.reference_velocity", "'xhat2' needs a leader whose "
-                                                           "x02 = x01' (A0 = [[0, I], ...]); "
-                                                           "use 'estimator_derivative'")
-    gains = Gains(
-        beta1=cfg["estimator"]["beta1"], beta2=cfg["estimator"]["beta2"], lam=c["lambda"],
-        K=_per_joint("controller.K", c["K"], n), Gamma=_per_joint("controller.Gamma",
-                                                                    c["Gamma"], n),
-        sigma=_per_joint("controller.sigma", c["sigma"], n),
-        use_xhat2=c["reference_velocity"] == "xhat2",
-    )
+    gains = _resolve_gains(cfg, nominal, leader, network, n)
     q_start = leader.reference(leader.chi0)[0]
     q0 = _per_agent("initial.q", cfg["initial"]["q"], N, n, default=q_start)
     dq0 = _per_agent("initial.dq", cfg["initial"]["dq"], N, n)

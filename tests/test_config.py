@@ -76,13 +76,12 @@ def test_resolved_config_round_trips(tmp_path):
     """The resolved config written to a run reloads to the same resolved config."""
     from cdl_el.scenario import build
 
-    cfg = config.load(config.bundled_config_path())
-    build(cfg)
+    given = config.load(config.bundled_config_path())
+    cfg = build(given).config
     path = tmp_path / "config.toml"
     path.write_text(config.to_toml(cfg))
     again = config.load(path)
-    build(again)
-    assert again == cfg
+    assert build(again).config == cfg == again
 
 
 def test_resolved_config_writes_matrices_row_by_row():

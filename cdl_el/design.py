@@ -1,0 +1,229 @@
+"""The design step: from an arm's nominal description to the scenario's ``"auto"`` settings.
+
+A control engineer tunes a controller from the arm's datasheet: its inertias, its joint
+limits, the motion the task asks for. This module does the same from the *nominal* model
+(the URDF as given, before heterogeneity, payload or environment), once, before the run.
+The resolved values are written into the run's ``config.toml``; while the run lasts the
+learner sees nothing but its own q, q' and its neighbours' messages.
+
+The rules (SPEC section 9: one scalar K cannot serve inertias that span four orders of
+magnitude; K roughly proportional to the joint's inertia works on every arm tried):
+
+* **Feedback** ``K_j = BANDWIDTH * Mbar_jj`` [N m s/rad], ``Mbar_jj`` the joint's diagonal
+  inertia [kg m^2] averaged over the leader's orbit. Near the reference the filtered error
+  obeys ``M r' = -K r``, whose fastest mode has the rate ``max eig(K^1/2 M^-1 K^1/2)``; RK4
+  resolves it at step h while ``h * rate <= 2.785``. Joints whose own rate
+  ``K_j (M^-1)_jj`` makes that mode too fast (a light wrist, coupled joints) are softened
+  one at a time (:func:`soften_gains`), never the whole arm uniformly, so the shoulders keep
+  the stiffness that holds the arm up.
+* **Filter** ``lambda = min(LAMBDA, BANDWIDTH / 10)`` [1/s]: ``e`` follows ``r`` an order of
+  magnitude slower than ``r`` follows ``K``.
+* **Adaptation** ``Gamma_j = gamma K_j`` with ``gamma = LEARNING_RATE / <|S|^2>`` (the mean
+  squared feature norm of the network along the orbit). With ``r ~ What~^T S / K_j`` the
+  weight error of joint j obeys ``What~_j' ~ -(Gamma_j / K_j) <S S^T> What~_j``: every joint
+  learns at the same rate, whatever its inertia.
+* **Leakage** ``sigma_j = RIDGE / K_j``: at steady state the sigma term acts as a ridge
+  penalty ``sigma_j K_j`` on the least-squares fit along the orbit (SPEC section 6), equal on
+  every joint; the weights leak at ``Gamma_j sigma_j = gamma RIDGE`` [1/s].
+* **Step** the largest whole divisor of the record period, at most :data:`MAX_DT`, for which
+  ``h * rate`` over the orbit stays below :data:`RK4_DESIGN_MARGIN` (a factor of 2.8 below
+  RK4's limit: room for heterogeneity and poses off the orbit during the transient).
+* **Leader** amplitudes inside the joint limits (80 % of the room around the nominal pose)
+  and joint speeds at most :data:`VELOCITY_FRACTION` of the URDF's velocity limits.
+
+This is design-time code on the world side: it reads the nominal Pinocchio model. The
+learner (:mod:`cdl_el.estimator`, :mod:`cdl_el.controller`, :mod:`cdl_el.kernels`) never
+imports it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pinocchio as pin
+from numpy.typing import NDArray
+
+from .robots import Robot
+
+#: Closed-loop bandwidth of the filtered error, K_j / M_jj [1/s].
+BANDWIDTH = 50.0
+#: Largest designed lambda [1/s].
+LAMBDA = 5.0
+#: Rate at which the weights' error decays along the orbit, Gamma_j <|S|^2> / K_j [1/s].
+LEARNING_RATE = 5.0
+#: sigma_j K_j, the ridge penalty of the steady-state fit (dimensionless).
+RIDGE = 1e-3
+#: Largest designed step [s] (RK4 at 1 ms is converged for every arm tried, SPEC section 6).
+MAX_DT = 1e-3
+#: Smallest designed step [s]; below it the run would take too long to be useful.
+MIN_DT = 1e-4
+#: RK4 is stable for y' = -a y while h a <= 2.785 (its stability limit on the real axis).
+RK4_REAL_AXIS_LIMIT = 2.785
+#: The design keeps h * (fastest feedback rate over the orbit) below this.
+RK4_DESIGN_MARGIN = 1.0
+#: Leader joint speeds at most this fraction of the URDF's velocity limit.
+VELOCITY_FRACTION = 0.5
+#: Default leader amplitude [rad] (before the per-harmonic division) and frequency [rad/s].
+AMPLITUDE = 0.4
+FREQUENCY = 1.0
+
+
+def mass_matrices(robot: Robot, q: NDArray) -> NDArray:
+    """M(q) (T, n, n) of the nominal model at the poses q (T, n), symmetrised (CRBA fills
+    only the upper triangle)."""
+    model = robot.model
+    data = model.createData()
+    out = np.empty((len(q), robot.dof, robot.dof))
+    for k, qk in enumerate(q):
+        M = pin.crba(model, data, robot.configuration(qk))
+        out[k] = np.triu(M) + np.triu(M, 1).T
+    return out
+
+
+def feedback_rate(K: NDArray, M_inv: NDArray) -> float:
+    """Fastest rate [1/s] of M r' = -K r over the poses: max eig(K^1/2 M^-1 K^1/2)."""
+    s = np.sqrt(np.asarray(K, dtype=float))
+    return float(np.linalg.eigvalsh(s[:, None] * M_inv * s[None, :])[..., -1].max())
+
+
+def soften_gains(K: NDArray, M_inv: NDArray, max_rate: float) -> NDArray:
+    """Lower only the stiffest joints of K until ``feedback_rate(K, M_inv) <= max_rate``.
+
+    Each pass caps every joint's own rate ``K_j (M^-1)_jj`` (its largest over the poses) at
+    80 % of the current largest one, so the joints that make the fastest mode are softened
+    first and a shoulder is touched only if it is itself among the stiffest.
+
+    Args:
+        K: (n,) feedback gains [N m s/rad].
+        M_inv: (T, n, n) inverse mass matrices at the poses the arm will visit.
+        max_rate: Largest admissible rate [1/s].
+
+    Returns:
+        The softened (n,) gains (a new array; K where nothing needs softening).
+    """
+    K = np.array(K, dtype=float)
+    diag = np.diagonal(M_inv, axis1=-2, axis2=-1).max(axis=0)
+    for _ in range(200):
+        if feedback_rate(K, M_inv) <= max_rate:
+            return K
+        own = K * diag
+        K = K * np.minimum(1.0, 0.8 * own.max() / own)
+    return K * (max_rate / feedback_rate(K, M_inv))  # pragma: no cover - uniform fallback
+
+
+def step_candidates(record_period: float, largest: float = MAX_DT,
+                    smallest: float = MIN_DT) -> list[float]:
+    """Whole divisors record_period / k of the record period in [smallest, largest], largest
+    first, rounded to 12 significant digits (so that they print and parse back exactly)."""
+    out = []
+    k = max(1, int(np.ceil(record_period / largest - 1e-9)))
+    while True:
+        h = float(f"{record_period / k:.12g}")
+        if h < smallest - 1e-15:
+            break
+        if h <= largest + 1e-15:
+            out.append(h)
+        k += 1
+    return out
+
+
+def largest_stable_step(rate: float, record_period: float,
+                        margin: float = RK4_DESIGN_MARGIN) -> float | None:
+    """The largest whole divisor of the record period with step * rate <= margin, or None
+    if even the smallest candidate (:data:`MIN_DT`) is too large."""
+    for h in step_candidates(record_period):
+        if h * rate <= margin:
+            return h
+    return None
+
+
+def orbit_poses(q_orbit: NDArray, count: int = 48) -> NDArray:
+    """About ``count`` poses evenly spread over the orbit samples (T, n)."""
+    idx = np.unique(np.linspace(0, len(q_orbit) - 1, count).round().astype(int))
+    return np.asarray(q_orbit)[idx]
+
+
+def design_feedback(robots: list[Robot], q_orbit: NDArray,
+                    record_period: float) -> tuple[NDArray, float, float]:
+    """Designed K (n,), step dt [s] and the fastest feedback rate [1/s] over the orbit.
+
+    ``K_j = BANDWIDTH * Mbar_jj``, the mean over the orbit's poses (and over the distinct
+    nominal arms, when the agents are different URDFs). Where RK4 could not resolve the
+    fastest mode at :data:`MAX_DT` with the design margin, the stiffest joints are softened
+    (:func:`soften_gains`) rather than the step shrunk by orders of magnitude: the shoulders
+    keep their K, and what is lost is wrist bandwidth. The step is then the largest whole
+    divisor of the record period (at most :data:`MAX_DT`) within the margin.
+    """
+    poses = orbit_poses(q_orbit)
+    M = np.concatenate([mass_matrices(robot, poses) for robot in robots])
+    M_inv = np.linalg.inv(M)
+    K = BANDWIDTH * np.diagonal(M, axis1=-2, axis2=-1).mean(axis=0)
+    K = soften_gains(K, M_inv, RK4_DESIGN_MARGIN / MAX_DT)
+    rate = feedback_rate(K, M_inv)
+    dt = largest_stable_step(rate, record_period)
+    return K, (MIN_DT if dt is None else dt), rate
+
+
+def design_adaptation(K: NDArray, mean_feature_norm2: float) -> tuple[NDArray, NDArray]:
+    """Gamma_j = gamma K_j with gamma = LEARNING_RATE / <|S|^2>, and sigma_j = RIDGE / K_j."""
+    K = np.asarray(K, dtype=float)
+    gamma = LEARNING_RATE / max(mean_feature_norm2, 1e-6)
+    return gamma * K, RIDGE / K
+
+
+def design_lambda() -> float:
+    """lambda = min(LAMBDA, BANDWIDTH / 10) [1/s]."""
+    return float(min(LAMBDA, BANDWIDTH / 10.0))
+
+
+def leader_amplitude(robot: Robot, nominal: NDArray, amplitude: NDArray, frequency: float,
+                     harmonics: NDArray) -> NDArray:
+    """Per-joint leader amplitudes [rad] that respect the joint limits and speed limits.
+
+    ``amplitude`` holds the amplitudes after the per-harmonic division (joint j moves as
+    ``a_j sin(h_j omega t + phi_j)``, speed ``a_j h_j omega``). They are clipped to 80 % of
+    the room between the nominal pose and the nearest position limit, and to
+    :data:`VELOCITY_FRACTION` of the URDF velocity limit (where the URDF gives one).
+    """
+    lo, hi = robot.angle_limits()
+    room = np.minimum(nominal - lo, hi - nominal)
+    a = np.minimum(amplitude, 0.8 * room)
+    vmax = velocity_limits(robot)
+    speed_cap = VELOCITY_FRACTION * vmax / (np.asarray(harmonics, dtype=float) * frequency)
+    return np.where(np.isfinite(speed_cap), np.minimum(a, speed_cap), a)
+
+
+def velocity_limits(robot: Robot) -> NDArray:
+    """The URDF's joint velocity limits [rad/s or m/s]; inf where none is given (0)."""
+    v = np.asarray(robot.model.velocityLimit, dtype=float).copy()
+    return np.where(v > 0, v, np.inf)
+
+
+
+
+
+def mean_feature_norm2(network, Z: NDArray) -> float:
+    """<|S(Z)|^2> over the orbit samples Z (T, 2n) for the network as it will be on the
+    orbit: a lattice's own centres, or a trajectory network's centres allocated along the
+    samples by its own rule (a new centre wherever none lies within ``spacing``)."""
+    from .rbf import gaussian_features
+
+    Z = np.asarray(Z, dtype=float)
+    if network.kind == "lattice":
+        centers = network.centers()
+    else:
+        scaled = Z / network.scale
+        kept = [scaled[0]]
+        for z in scaled[1:]:
+            if np.min(np.sum((np.asarray(kept) - z) ** 2, axis=1)) > network.spacing**2:
+                kept.append(z)
+        centers = np.asarray(kept) * network.scale
+    S = gaussian_features(Z, centers, network.eta)
+    return float(np.mean(np.sum(S**2, axis=1)))
+
+
+__all__ = [
+    "AMPLITUDE", "BANDWIDTH", "FREQUENCY", "design_adaptation", "design_feedback",
+    "design_lambda", "feedback_rate", "largest_stable_step", "leader_amplitude",
+    "mass_matrices", "mean_feature_norm2", "soften_gains", "step_candidates",
+    "velocity_limits",
+]
