@@ -222,8 +222,9 @@ def mean_feature_norm2(network, Z: NDArray) -> float:
 
 
 __all__ = [
-    "AMPLITUDE", "BANDWIDTH", "FREQUENCY", "design_adaptation", "design_feedback",
+    "AMPLITUDE", "BANDWIDTH", "FREQUENCY", "RK4_DESIGN_MARGIN", "RK4_REAL_AXIS_LIMIT",
+    "design_adaptation", "design_feedback",
     "design_lambda", "feedback_rate", "largest_stable_step", "leader_amplitude",
-    "mass_matrices", "mean_feature_norm2", "soften_gains", "step_candidates",
+    "mass_matrices", "mean_feature_norm2", "orbit_poses", "soften_gains", "step_candidates",
     "velocity_limits",
 ]

@@ -107,29 +107,30 @@ def _check_memory(N: int, n: int, P: int, duration: float, dt: float, record_eve
                                                     "simulation.record_rate or the duration")
 
 
-#: RK4 is stable for y' = -a y while dt a <= 2.785 (its stability limit on the real axis).
-RK4_REAL_AXIS_LIMIT = 2.785
-
-
 def _floor2(x: float) -> float:
     """x rounded down to two significant digits (a bound the user can copy safely)."""
     e = np.floor(np.log10(x)) - 1
     return float(np.floor(x / 10**e) * 10**e)
 
 
-def _check_step_size(plant: Plant, K: np.ndarray, q0: np.ndarray, dt: float) -> None:
-    """Refuse a step the feedback alone makes numerically unstable.
+def _check_step_size(plant: Plant, K: NDArray, q0: NDArray, dt: float, q_orbit: NDArray,
+                     nominal: list[Robot], record_period: float, duration: float) -> None:
+    """Refuse a step the feedback alone makes numerically unstable, with fixes that work.
 
     Near the reference the filtered error obeys M r' ~ -K r, whose fastest mode decays at
     the largest eigenvalue a of M^-1 K (that of K^1/2 M^-1 K^1/2); RK4 then needs
     dt a <= 2.785. Light links (a wrist) with the gains of a heavy arm exceed it, and the
-    run would blow up within milliseconds. The eigenvalues scale with K, so multiplying K
-    by 2.785 / (dt a) or less is a sufficient fix. This is the simulator's check, on the
-    true plant: the controller never sees M.
+    run would blow up within milliseconds. Every agent is checked at its initial pose and
+    the worst is named. The fixes are computed over every agent and the nominal arms on the
+    leader's orbit, with the design's margin (:mod:`cdl_el.design`): per-joint K that
+    softens only the stiffest joints, or a step that is a whole divisor of the record period
+    and of the duration. This is the simulator's check, on the true plant: the controller
+    never sees M.
     """
     if np.any(K < 0):
         return  # a destabilising gain is the user's experiment; the run reports divergence
-    sqrt_k = np.sqrt(K)
+    M_inv = []
+    worst = (0.0, 0)
     for i, robot in enumerate(plant.robots):
         M = plant.mass_matrix(i, q0[i])
         inertia = np.linalg.eigvalsh(M)
@@ -139,21 +140,36 @@ def _check_step_size(plant: Plant, K: np.ndarray, q0: np.ndarray, dt: float) -> 
                              f"the initial pose (joint '{robot.joint_names[j]}' moves almost "
                              f"no mass, M_jj = {M[j, j]:.3g}); give its child link a mass "
                              "and inertia, or lock the joint")
-        M_inv = np.linalg.inv(M)
-        rate = float(np.linalg.eigvalsh(sqrt_k[:, None] * M_inv * sqrt_k[None, :])[-1])
-        if rate * dt > RK4_REAL_AXIS_LIMIT:
-            # The stiffest joints: their own rates K_j (M^-1)_jj, fastest first.
-            own = K * np.diag(M_inv)
-            order = [int(j) for j in np.argsort(-own)]
-            stiff = [j for j in order if own[j] * dt > 0.5 * RK4_REAL_AXIS_LIMIT] or order[:1]
-            names = ", ".join(f"'{robot.joint_names[j]}'" for j in stiff)
-            raise ConfigError(
-                "simulation.dt",
-                f"dt = {dt:g} s is too large for agent {i + 1} ({robot.name}): its fastest "
-                f"feedback mode (M^-1 K at the initial pose) has rate {rate:.3g} 1/s and RK4 "
-                f"needs dt <= {_floor2(RK4_REAL_AXIS_LIMIT / rate):g} s; set simulation.dt, "
-                f"or multiply controller.K by {_floor2(RK4_REAL_AXIS_LIMIT / (dt * rate)):g} "
-                f"or less (stiffest joints: {names})")
+        M_inv.append(np.linalg.inv(M))
+        rate = design.feedback_rate(K, M_inv[-1][None])
+        if rate > worst[0]:
+            worst = (rate, i)
+    rate, i = worst
+    if rate * dt <= design.RK4_REAL_AXIS_LIMIT:
+        return
+    robot = plant.robots[i]
+    poses = design.orbit_poses(q_orbit)
+    stack = np.concatenate([np.asarray(M_inv)] + [
+        np.linalg.inv(design.mass_matrices(r, poses)) for r in nominal])
+    # The stiffest joints: their own rates K_j (M^-1)_jj, fastest first.
+    own = K * np.diag(M_inv[i])
+    order = [int(j) for j in np.argsort(-own)]
+    stiff = [j for j in order if own[j] * dt > 0.5 * design.RK4_REAL_AXIS_LIMIT] or order[:1]
+    names = ", ".join(f"'{robot.joint_names[j]}'" for j in stiff)
+    soft = design.soften_gains(K, stack, design.RK4_DESIGN_MARGIN / dt)
+    fixed = ", ".join(f"{_floor2(k) if k < K[j] else float(K[j]):g}" for j, k in enumerate(soft))
+    fixes = f"--set 'controller.K=[{fixed}]'"
+    steps = [h for h in design.step_candidates(record_period)
+             if h * design.feedback_rate(K, stack) <= design.RK4_DESIGN_MARGIN
+             and abs(duration / h - round(duration / h)) <= 1e-6 * duration / h]
+    if steps:
+        fixes += f" (softens those joints only), or --set simulation.dt={steps[0]:g}"
+    raise ConfigError(
+        "simulation.dt",
+        f"dt = {dt:g} s is too large for the feedback gains: agent {i + 1} ({robot.name}), "
+        f"the worst of {plant.N}, has a feedback mode (M^-1 K at the initial pose) of rate "
+        f"{rate:.3g} 1/s and RK4 needs dt <= {_floor2(design.RK4_REAL_AXIS_LIMIT / rate):g} "
+        f"s (stiffest joints: {names}); fix: {fixes}")
 
 
 def _load_robots(cfg: dict[str, Any]) -> tuple[list[Robot], list[tuple[float, ...] | None],
@@ -249,7 +265,9 @@ def _network(cfg: dict[str, Any], leader: Leader, n: int) -> LatticeRBF | Trajec
     dim = 2 * n
     kind = nc["type"]
     if kind == "auto":
-        kind = "lattice" if nc["nodes"] ** dim <= 4096 else "trajectory"
+        # A full lattice while it fits the per-agent neuron budget (the paper's 256 for
+        # 2 DOF); beyond, centres along the path.
+        kind = "lattice" if nc["nodes"] ** dim <= nc["max_neurons"] else "trajectory"
         nc["type"] = kind
     Z = _orbit_Z(leader)
     if nc["spacing"] == AUTO:
@@ -359,7 +377,8 @@ def build(cfg: dict[str, Any]) -> Scenario:
     cfg["learning"]["window"] = list(window)
     record_every = int(round(1.0 / (sim["record_rate"] * sim["dt"])))
     _check_memory(N, n, network.num_neurons, duration, sim["dt"], record_every)
-    _check_step_size(plant, gains.K, q0, sim["dt"])
+    _check_step_size(plant, gains.K, q0, sim["dt"], _orbit_Z(leader)[:, :n], nominal,
+                     1.0 / sim["record_rate"], duration)
     return Scenario(cfg, robots, plant, leader, graph, network, gains, q0, dq0, window,
                     record_every)
 

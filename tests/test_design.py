@@ -1,0 +1,109 @@
+"""The design step turns an arm's nominal description into settings that obey its rules:
+K proportional to the joint inertias except where RK4 needs softening, Gamma and sigma
+tied to K, a step that divides the record period, a leader inside the joint limits, and
+explicit values that always win. Truth: Pinocchio's CRBA of the nominal model."""
+
+from __future__ import annotations
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from cdl_el import config, design
+from cdl_el.robots import ROBOTS, load_robot
+from cdl_el.scenario import build
+
+
+def _arm_cfg(name: str, **overrides) -> dict:
+    raw = config.arm_preset(name, 3)
+    raw["robots"]["name"] = name
+    for key, value in overrides.items():
+        config.apply_override(raw, key, value)
+    return config.validate(raw)
+
+
+def _crba(robot, q) -> np.ndarray:
+    M = pin.crba(robot.model, robot.model.createData(), robot.configuration(q))
+    return np.triu(M) + np.triu(M, 1).T
+
+
+def test_soften_gains_lowers_only_the_stiff_joints():
+    """A light wrist next to a heavy shoulder: only the wrist's K drops, and the fastest mode
+    ends within the bound; a K already within it is returned unchanged."""
+    M = np.diag([5.0, 1e-3])
+    M_inv = np.linalg.inv(M)[None]
+    K = np.array([100.0, 100.0])
+    soft = design.soften_gains(K, M_inv, 1000.0)
+    assert soft[0] == 100.0 and soft[1] < 100.0
+    assert design.feedback_rate(soft, M_inv) <= 1000.0
+    assert np.array_equal(design.soften_gains(soft, M_inv, 1000.0), soft)
+
+
+def test_step_candidates_divide_the_record_period():
+    """Every candidate step is a whole divisor of the record period, at most 1 ms, largest
+    first; the stable step is the largest candidate within the margin."""
+    steps = design.step_candidates(0.01)
+    assert steps[0] == 1e-3 and steps == sorted(steps, reverse=True)
+    for h in steps:
+        assert abs(0.01 / h - round(0.01 / h)) < 1e-9
+    assert design.largest_stable_step(1450.0, 0.01) == pytest.approx(0.01 / 15)
+    assert design.largest_stable_step(1e9, 0.01) is None
+
+
+@pytest.mark.parametrize("name", ["ur5", "panda", "so101"])
+def test_designed_gains_follow_the_rules(name):
+    """K_j = BANDWIDTH * mean-orbit M_jj (CRBA), unless softened for RK4; Gamma_j / K_j and
+    sigma_j K_j are the same on every joint; the designed step keeps RK4's fastest mode
+    within the margin on the orbit; config.toml records the values the run uses."""
+    scn = build(_arm_cfg(name))
+    c = scn.config["controller"]
+    K, Gamma, sigma = (np.asarray(c[k]) for k in ("K", "Gamma", "sigma"))
+    robot = load_robot(name)
+    q = scn.leader.reference(scn.leader.state(np.linspace(0, scn.leader.slowest_period,
+                                                          720)))[0]
+    poses = design.orbit_poses(q)
+    M = np.stack([_crba(robot, qk) for qk in poses])
+    target = design.BANDWIDTH * np.diagonal(M, axis1=1, axis2=2).mean(axis=0)
+    assert np.all(K <= target * (1 + 1e-3))
+    unsoftened = K >= target * (1 - 1e-3)
+    assert unsoftened.sum() >= len(K) // 2  # the heavy joints keep their K
+    np.testing.assert_allclose(Gamma / K, (Gamma / K)[0], rtol=2e-3)
+    np.testing.assert_allclose(sigma * K, design.RIDGE, rtol=2e-3)
+    dt = scn.config["simulation"]["dt"]
+    assert abs(0.01 / dt - round(0.01 / dt)) < 1e-9
+    assert dt * design.feedback_rate(K, np.linalg.inv(M)) <= design.RK4_DESIGN_MARGIN * 1.01
+    np.testing.assert_array_equal(scn.gains.K, K)
+    assert scn.config["estimator"]["initial"] == "own_position"
+
+
+def test_explicit_values_win():
+    """A given K, lambda, Gamma, sigma or dt is used as given; the rest is still designed."""
+    scn = build(_arm_cfg("ur5", **{"controller.lambda": 3.0, "controller.Gamma": 7.0,
+                                   "simulation.dt": 5e-4}))
+    c = scn.config["controller"]
+    assert c["lambda"] == 3.0 and c["Gamma"] == 7.0 and scn.config["simulation"]["dt"] == 5e-4
+    assert isinstance(c["K"], list) and len(c["K"]) == 6
+    np.testing.assert_allclose(np.asarray(c["sigma"]) * np.asarray(c["K"]), design.RIDGE,
+                               rtol=2e-3)
+
+
+def test_design_reads_the_nominal_arm_only():
+    """Heterogeneity changes the agents, not the design: the same gains with and without."""
+    plain = build(_arm_cfg("ur5"))
+    varied = build(_arm_cfg("ur5", **{"robots.heterogeneity": 0.3}))
+    assert plain.config["controller"] == varied.config["controller"]
+    assert plain.config["simulation"]["dt"] == varied.config["simulation"]["dt"]
+
+
+@pytest.mark.parametrize("name", sorted(ROBOTS))
+def test_leader_respects_position_and_speed_limits(name):
+    """The designed leader stays inside every joint's limits and below half its URDF speed
+    limit over a whole period."""
+    scn = build(_arm_cfg(name))
+    robot = scn.robots[0]
+    t = np.linspace(0.0, scn.leader.slowest_period, 2000)
+    q, dq, _ = scn.leader.reference(scn.leader.state(t))
+    lo, hi = robot.angle_limits()
+    assert np.all(q >= lo - 1e-9) and np.all(q <= hi + 1e-9)
+    vmax = design.velocity_limits(robot)
+    assert np.all(np.abs(dq) <= design.VELOCITY_FRACTION * vmax * (1 + 1e-6))
