@@ -378,6 +378,12 @@ def summary_table(metrics: dict[str, Any]) -> str:
         f"{'agent':>5}  {'est. settle [s]':>15}  {'max |e| t>=' + format(s['transient'], 'g'):>14}s"
         f"  {'rms |e| last 2T':>15}  learned H rel. RMS per joint (on the leader orbit)",
     ]
+    locked = {tuple(a.get("locked_joints", {}).items()) for a in metrics["agents"]}
+    for group in sorted(locked):
+        if group:
+            shown = ", ".join(f"{k}={v:g}" for k, v in group[:8])
+            more = f" and {len(group) - 8} more" if len(group) > 8 else ""
+            lines.insert(1, f"locked joints: {shown}{more}")
     for a in metrics["agents"]:
         h = a.get("learned_H_relative_rms")
         hs = "  ".join(f"{100 * x:5.2f}%" for x in h) if h else "-"

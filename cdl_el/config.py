@@ -280,7 +280,7 @@ SCHEMA: dict[str, dict[str, tuple[Checker, Any]]] = {
         "upper": (or_literal(real_or_list(), "orbit"), "orbit"),
         "margin": (real(0.0), 0.2),
         "eta": (or_literal(real_or_list(0.0, strict_lo=True), AUTO), AUTO),
-        "width": (real(0.0, strict_lo=True), 1.5),
+        "width": (or_literal(real(0.0, strict_lo=True), AUTO), AUTO),
         "spacing": (or_literal(real(0.0, strict_lo=True), AUTO), AUTO),
         "max_neurons": (integer(1), 1000),
         "cutoff": (real(0.0, strict_lo=True), 4.0),

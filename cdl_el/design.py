@@ -9,9 +9,14 @@ learner sees nothing but its own q, q' and its neighbours' messages.
 The rules (SPEC section 9: one scalar K cannot serve inertias that span four orders of
 magnitude; K roughly proportional to the joint's inertia works on every arm tried):
 
-* **Feedback** ``K_j = BANDWIDTH * Mbar_jj`` [N m s/rad], ``Mbar_jj`` the joint's diagonal
-  inertia [kg m^2] averaged over the leader's orbit. Near the reference the filtered error
-  obeys ``M r' = -K r``, whose fastest mode has the rate ``max eig(K^1/2 M^-1 K^1/2)``; RK4
+* **Feedback** ``K_j = max(BANDWIDTH * Mbar_jj, tau_j / (lambda DROOP))`` [N m s/rad],
+  ``Mbar_jj`` the joint's diagonal inertia [kg m^2] averaged over the leader's orbit and
+  ``tau_j`` the largest torque the orbit asks of the joint (RNEA of the nominal arm). Before
+  the network has learned anything the arm is held by ``K r`` alone, with a steady error
+  ``e = tau / (K lambda)``: the second term bounds that droop by :data:`DROOP` (short,
+  light links have much gravity for their inertia: g / M ~ 9.81 / l). Near the reference
+  the filtered error obeys ``M r' = -K r``, whose fastest mode has the rate
+  ``max eig(K^1/2 M^-1 K^1/2)``; RK4
   resolves it at step h while ``h * rate <= 2.785``. Joints whose own rate
   ``K_j (M^-1)_jj`` makes that mode too fast (a light wrist, coupled joints) are softened
   one at a time (:func:`soften_gains`), never the whole arm uniformly, so the shoulders keep
@@ -48,6 +53,8 @@ from .robots import Robot
 BANDWIDTH = 50.0
 #: Largest designed lambda [1/s].
 LAMBDA = 5.0
+#: Largest steady error [rad] of the feedback alone against the orbit's torques.
+DROOP = 0.05
 #: Rate at which the weights' error decays along the orbit, Gamma_j <|S|^2> / K_j [1/s].
 LEARNING_RATE = 5.0
 #: sigma_j K_j, the ridge penalty of the steady-state fit (dimensionless).
@@ -62,6 +69,11 @@ RK4_REAL_AXIS_LIMIT = 2.785
 RK4_DESIGN_MARGIN = 1.0
 #: Leader joint speeds at most this fraction of the URDF's velocity limit.
 VELOCITY_FRACTION = 0.5
+#: Trajectory network: Gaussian width and allocation distance, in units of the orbit's
+#: half-range (network.scale). Finer than the hand-tuned UR5/Panda configs' 1.5 / 0.3: the
+#: dynamics of short, light arms vary faster along the orbit than those widths resolve.
+WIDTH = 1.0
+SPACING = 0.2
 #: Default leader amplitude [rad] (before the per-harmonic division) and frequency [rad/s].
 AMPLITUDE = 0.4
 FREQUENCY = 1.0
@@ -136,27 +148,45 @@ def largest_stable_step(rate: float, record_period: float,
     return None
 
 
+def orbit_indices(samples: int, count: int = 48) -> NDArray:
+    """About ``count`` indices evenly spread over ``samples`` orbit samples."""
+    return np.unique(np.linspace(0, samples - 1, count).round().astype(int))
+
+
 def orbit_poses(q_orbit: NDArray, count: int = 48) -> NDArray:
     """About ``count`` poses evenly spread over the orbit samples (T, n)."""
-    idx = np.unique(np.linspace(0, len(q_orbit) - 1, count).round().astype(int))
-    return np.asarray(q_orbit)[idx]
+    return np.asarray(q_orbit)[orbit_indices(len(q_orbit), count)]
 
 
-def design_feedback(robots: list[Robot], q_orbit: NDArray,
+def orbit_torques(robot: Robot, q: NDArray, dq: NDArray, ddq: NDArray) -> NDArray:
+    """RNEA torques (T, n) of the nominal arm along the reference samples."""
+    model = robot.model
+    data = model.createData()
+    return np.stack([pin.rnea(model, data, robot.configuration(a), b, c).copy()
+                     for a, b, c in zip(q, dq, ddq, strict=True)])
+
+
+def design_feedback(robots: list[Robot], orbit: tuple[NDArray, NDArray, NDArray],
                     record_period: float) -> tuple[NDArray, float, float]:
-    """Designed K (n,), step dt [s] and the fastest feedback rate [1/s] over the orbit.
+    """Designed K (n,), step dt [s] and the fastest feedback rate [1/s] over the orbit
+    ``(q, dq, ddq)`` (each (T, n), the leader's reference).
 
-    ``K_j = BANDWIDTH * Mbar_jj``, the mean over the orbit's poses (and over the distinct
-    nominal arms, when the agents are different URDFs). Where RK4 could not resolve the
+    ``K_j = max(BANDWIDTH * Mbar_jj, tau_j / (lambda DROOP))`` over the orbit's poses (and
+    over the distinct nominal arms, when the agents are different URDFs). Where RK4 could
+    not resolve the
     fastest mode at :data:`MAX_DT` with the design margin, the stiffest joints are softened
     (:func:`soften_gains`) rather than the step shrunk by orders of magnitude: the shoulders
     keep their K, and what is lost is wrist bandwidth. The step is then the largest whole
     divisor of the record period (at most :data:`MAX_DT`) within the margin.
     """
-    poses = orbit_poses(q_orbit)
-    M = np.concatenate([mass_matrices(robot, poses) for robot in robots])
+    idx = orbit_indices(len(orbit[0]))
+    q, dq, ddq = (np.asarray(a)[idx] for a in orbit)
+    M = np.concatenate([mass_matrices(robot, q) for robot in robots])
     M_inv = np.linalg.inv(M)
-    K = BANDWIDTH * np.diagonal(M, axis1=-2, axis2=-1).mean(axis=0)
+    tau = np.max([np.abs(orbit_torques(robot, q, dq, ddq)).max(axis=0) for robot in robots],
+                 axis=0)
+    K = np.maximum(BANDWIDTH * np.diagonal(M, axis1=-2, axis2=-1).mean(axis=0),
+                   tau / (design_lambda() * DROOP))
     K = soften_gains(K, M_inv, RK4_DESIGN_MARGIN / MAX_DT)
     rate = feedback_rate(K, M_inv)
     dt = largest_stable_step(rate, record_period)

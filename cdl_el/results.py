@@ -135,7 +135,8 @@ def evaluate(scn: Scenario, res: SimulationResult, mode: str) -> Evaluation:
 
     agents = []
     for i in range(scn.N):
-        entry: dict[str, Any] = {"agent": i + 1, "robot": scn.robots[i].name}
+        entry: dict[str, Any] = {"agent": i + 1, "robot": scn.robots[i].name,
+                                 "locked_joints": dict(scn.robots[i].locked)}
         active = int(res.extra["active"][i]) if "active" in res.extra else None
         entry["active_neurons"] = active
         # Per agent: P centres of 2n coordinates and P weights per joint, float64.

@@ -253,10 +253,16 @@ def _leader(cfg: dict[str, Any], robot: Robot, ready: tuple[float, ...] | None,
     return Leader(A0, chi0)
 
 
-def _orbit_Z(leader: Leader, samples: int = 720) -> np.ndarray:
-    """(samples, 2n) leader (q, dq) over one slowest period (or 20 s if not periodic)."""
+def _orbit(leader: Leader, samples: int = 720) -> tuple[NDArray, NDArray, NDArray]:
+    """The leader's reference (q, dq, ddq), each (samples, n), over one slowest period (or
+    20 s if it is not periodic)."""
     T = leader.slowest_period if np.isfinite(leader.slowest_period) else 20.0
-    q, dq, _ = leader.reference(leader.state(np.linspace(0.0, T, samples)))
+    return leader.reference(leader.state(np.linspace(0.0, T, samples)))
+
+
+def _orbit_Z(leader: Leader, samples: int = 720) -> NDArray:
+    """(samples, 2n) leader (q, dq) over one slowest period (or 20 s if not periodic)."""
+    q, dq, _ = _orbit(leader, samples)
     return np.concatenate([q, dq], axis=1)
 
 
@@ -271,7 +277,9 @@ def _network(cfg: dict[str, Any], leader: Leader, n: int) -> LatticeRBF | Trajec
         nc["type"] = kind
     Z = _orbit_Z(leader)
     if nc["spacing"] == AUTO:
-        nc["spacing"] = TRAJECTORY_SPACING
+        nc["spacing"] = design.SPACING
+    if nc["width"] == AUTO:
+        nc["width"] = design.WIDTH
     if kind == "lattice":
         lo, hi = Z.min(axis=0), Z.max(axis=0)
         pad = nc["margin"] * np.maximum(hi - lo, 1e-3) + 1e-3
@@ -306,7 +314,7 @@ def _resolve_gains(cfg: dict[str, Any], nominal: list[Robot], leader: Leader,
     auto = {k for k in ("K", "lambda", "Gamma", "sigma") if c[k] == AUTO}
     if sim["dt"] == AUTO or auto:
         Z = _orbit_Z(leader)
-        K, dt, _ = design.design_feedback(nominal, Z[:, :n], 1.0 / sim["record_rate"])
+        K, dt, _ = design.design_feedback(nominal, _orbit(leader), 1.0 / sim["record_rate"])
         if c["K"] == AUTO:
             c["K"] = _rounded(K)
         if sim["dt"] == AUTO:
@@ -343,10 +351,6 @@ def _rounded(x: NDArray) -> list[float]:
     """Designed values to 4 significant digits: config.toml stays readable, and the run uses
     exactly what it records."""
     return [float(f"{v:.4g}") for v in np.asarray(x, dtype=float)]
-
-
-#: Designed allocation distance of a trajectory network (units of network.scale).
-TRAJECTORY_SPACING = 0.3
 
 
 def build(cfg: dict[str, Any]) -> Scenario:

@@ -1,0 +1,41 @@
+"""Every listed arm out of the box: ``cdl-el --robot NAME`` with no other option designs its
+own gains, step, leader and network, completes with exit 0, tracks, and saves a model that
+matches Pinocchio's RNEA of the arm as locked.
+
+The figures come from the run directory alone (``benchmarks/arms.py``'s independent
+check: NumPy on ``learned/agent_<i>.npz``, Pinocchio on ``robots/agent_<i>.urdf``). The
+suite runs 3 agents for 60 s; the full 200 s, 5-agent table is ``benchmarks/arms.py``.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import pytest
+
+from cdl_el.cli import main
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "benchmarks"))
+from arms import ARMS, BARS, check_run  # noqa: E402
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ARMS)
+def test_arm_out_of_the_box(name, tmp_path):
+    """Exit 0; over the last third the worst tracking error <= 0.05 rad; every agent's saved
+    model within 3 % (vector) and 5 % (every joint with torque RMS > 1 N m) of RNEA on the
+    recorded leader reference; at most 1000 neurons per agent; the run is named after the
+    arm."""
+    out = tmp_path / "run"
+    code = main(["--robot", name, "--agents", "3", "--duration", "60", "--out", str(out),
+                 "--quiet", "--no-figures"])
+    assert code == 0
+    row = check_run(out)
+    assert row["status"] == "completed"
+    assert row["tracking_last_third"] <= BARS["tracking"]
+    assert row["vector_max"] <= BARS["vector"], row["agents"]
+    assert row["loaded_max"] is None or row["loaded_max"] <= BARS["loaded"], row["agents"]
+    assert row["neurons_max"] <= BARS["neurons"]
+    assert f'name = "{name}"' in (out / "config.toml").read_text()
