@@ -101,10 +101,10 @@ def passes(row: dict) -> bool:
 
 
 def run_case(arm: str, heterogeneity: float, duration: float, agents: int,
-             folder: Path) -> dict:
+             folder: Path, index: int = 0) -> dict:
     """One CLI run, timed from outside, and its figures."""
     source = ["--urdf", arm] if arm.endswith(".urdf") else ["--robot", arm]
-    out = folder / f"{Path(arm).stem}-F{heterogeneity:g}"
+    out = folder / f"{index:02d}-{Path(arm).stem}-F{heterogeneity:g}"
     cmd = ["cdl-el", *source, "--agents", str(agents), "--duration", f"{duration:g}",
            "--no-figures", "--quiet", "--out", str(out)]
     if heterogeneity:
@@ -157,8 +157,8 @@ def main(argv: list[str] | None = None) -> int:
         folder.mkdir(parents=True, exist_ok=True)
         cases = [(a, f) for a in arms for f in args.heterogeneity]
         with ThreadPoolExecutor(args.jobs) as pool:
-            rows = list(pool.map(lambda c: run_case(c[0], c[1], args.duration, args.agents,
-                                                    folder), cases))
+            rows = list(pool.map(lambda k: run_case(*cases[k], args.duration, args.agents,
+                                                    folder, k), range(len(cases))))
     print(table(rows))
     if args.json:
         args.json.write_text(json.dumps(rows, indent=2) + "\n")

@@ -2,8 +2,8 @@
 
 ``cdl-el`` alone runs the paper's scenario; run options also work without the verb
 (``cdl-el --urdf arm.urdf --agents 5``). Errors on bad input are one line on stderr,
-exit code 2 (3 for a diverged run, 130 for an interrupted one); ``--debug`` shows the
-traceback.
+exit code 2 (3 for a diverged run, 4 for one that does not track, 130 for an interrupted
+one); ``--debug`` shows the traceback.
 """
 
 from __future__ import annotations
@@ -403,11 +403,17 @@ def robots_command(argv: list[str]) -> int:
     p.parse_args(argv)
     from .robots import ROBOTS, load_robot
 
-    print(f"{'name':<28} {'DOF':>3}  {'locked joints':<36} description")
+    rows = []
     for name, spec in sorted(ROBOTS.items()):
         robot = load_robot(name)
-        locked = ", ".join(f"{k}={v:g}" for k, v in robot.locked.items()) or "-"
-        print(f"{name:<28} {robot.dof:>3}  {locked:<36} {spec.description}")
+        locked = ", ".join(f"{k}={v:g}" for k, v in list(robot.locked.items())[:2])
+        if len(robot.locked) > 2:
+            locked += f" (+{len(robot.locked) - 2} more)"
+        rows.append((name, str(robot.dof), locked or "-", spec.description))
+    head = ("name", "DOF", "locked joints", "description")
+    width = [max(len(r[c]) for r in [head, *rows]) for c in range(3)]
+    for r in [head, *rows]:
+        print(f"{r[0]:<{width[0]}}  {r[1]:>{width[1]}}  {r[2]:<{width[2]}}  {r[3]}")
     return EXIT_OK
 
 

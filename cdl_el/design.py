@@ -9,7 +9,8 @@ learner sees nothing but its own q, q' and its neighbours' messages.
 The rules (SPEC section 9: one scalar K cannot serve inertias that span four orders of
 magnitude; K roughly proportional to the joint's inertia works on every arm tried):
 
-* **Feedback** ``K_j = max(BANDWIDTH * Mbar_jj, tau_j / (lambda DROOP))`` [N m s/rad],
+* **Feedback** ``K_j = max(BANDWIDTH * Mbar_jj, tau_j / (lambda DROOP))`` [N m s/rad]
+  (raised where gravity's stiffness would win, :func:`stiffen_gains`),
   ``Mbar_jj`` the joint's diagonal inertia [kg m^2] averaged over the leader's orbit and
   ``tau_j`` the largest torque the orbit asks of the joint (RNEA of the nominal arm). Before
   the network has learned anything the arm is held by ``K r`` alone, with a steady error
@@ -19,8 +20,9 @@ magnitude; K roughly proportional to the joint's inertia works on every arm trie
   ``max eig(K^1/2 M^-1 K^1/2)``; RK4
   resolves it at step h while ``h * rate <= 2.785``. Joints whose own rate
   ``K_j (M^-1)_jj`` makes that mode too fast (a light wrist, coupled joints) are softened
-  one at a time (:func:`soften_gains`), never the whole arm uniformly, so the shoulders keep
-  the stiffness that holds the arm up.
+  one at a time (:func:`soften_gains`), never the whole arm uniformly and never below
+  ``hold_j = tau_j / (lambda HOLD_DROOP)``, so the shoulders keep the stiffness that holds
+  the arm up; where that is not enough, the step shrinks.
 * **Filter** ``lambda = min(LAMBDA, BANDWIDTH / 10)`` [1/s]: ``e`` follows ``r`` an order of
   magnitude slower than ``r`` follows ``K``.
 * **Adaptation** ``Gamma_j = gamma K_j`` with ``gamma = LEARNING_RATE / <|S|^2>`` (the mean
@@ -47,14 +49,19 @@ import numpy as np
 import pinocchio as pin
 from numpy.typing import NDArray
 
+from .errors import RobotError
 from .robots import Robot
 
 #: Closed-loop bandwidth of the filtered error, K_j / M_jj [1/s].
 BANDWIDTH = 50.0
 #: Largest designed lambda [1/s].
 LAMBDA = 5.0
-#: Largest steady error [rad] of the feedback alone against the orbit's torques.
+#: Steady error [rad] of the feedback alone against the orbit's torques: the design target,
+#: and the most that softening for RK4 may allow before the step shrinks instead.
 DROOP = 0.05
+HOLD_DROOP = 0.25
+#: The feedback's static stiffness keeps at least this fraction against gravity's.
+STIFFNESS_FLOOR = 0.5
 #: Rate at which the weights' error decays along the orbit, Gamma_j <|S|^2> / K_j [1/s].
 LEARNING_RATE = 5.0
 #: sigma_j K_j, the ridge penalty of the steady-state fit (dimensionless).
@@ -77,6 +84,24 @@ SPACING = 0.2
 #: Default leader amplitude [rad] (before the per-harmonic division) and frequency [rad/s].
 AMPLITUDE = 0.4
 FREQUENCY = 1.0
+
+
+def require_inertia(robot: Robot, M: NDArray, where: str) -> None:
+    """Refuse a mass matrix that is singular: a movable joint that moves (almost) no mass
+    cannot be controlled or simulated. The error names the joint and a fix to paste."""
+    inertia = np.linalg.eigvalsh(M)
+    if inertia[0] > 1e-12 * max(inertia[-1], 1e-300):
+        return
+    if not np.any(M):
+        raise RobotError(f"{robot.name}: no moving link of the URDF has a mass (no <inertial> "
+                         "data): the dynamics are undefined; add each link's <inertial> "
+                         "(mass, centre of mass, inertia) to the URDF")
+    j = int(np.argmin(np.diag(M)))
+    name = robot.joint_names[j]
+    raise RobotError(f"{robot.name}: the mass matrix is singular {where} (joint '{name}' moves "
+                     f"almost no mass, M_jj = {M[j, j]:.3g}); give its child link a mass and "
+                     f"inertia in the URDF, or lock the joint: --set 'robots.lock={{{name} = "
+                     "0.0}'")
 
 
 def mass_matrices(robot: Robot, q: NDArray) -> NDArray:
@@ -125,7 +150,8 @@ def soften_gains(K: NDArray, M_inv: NDArray, max_rate: float) -> NDArray:
 def step_candidates(record_period: float, largest: float = MAX_DT,
                     smallest: float = MIN_DT) -> list[float]:
     """Whole divisors record_period / k of the record period in [smallest, largest], largest
-    first, rounded to 12 significant digits (so that they print and parse back exactly)."""
+    first: those that are short decimals (1, 2, 2.5, 4, 5 times a power of ten, as a user
+    would write them), or every divisor when the record period has none in range."""
     out = []
     k = max(1, int(np.ceil(record_period / largest - 1e-9)))
     while True:
@@ -135,7 +161,8 @@ def step_candidates(record_period: float, largest: float = MAX_DT,
         if h <= largest + 1e-15:
             out.append(h)
         k += 1
-    return out
+    short = [h for h in out if float(f"{h:.2g}") == h]
+    return short or out
 
 
 def largest_stable_step(rate: float, record_period: float,
@@ -156,6 +183,45 @@ def orbit_indices(samples: int, count: int = 48) -> NDArray:
 def orbit_poses(q_orbit: NDArray, count: int = 48) -> NDArray:
     """About ``count`` poses evenly spread over the orbit samples (T, n)."""
     return np.asarray(q_orbit)[orbit_indices(len(q_orbit), count)]
+
+
+def gravity_stiffness(robot: Robot, q: NDArray) -> NDArray:
+    """Symmetric part of dg/dq (T, n, n) [N m/rad] of the nominal arm at the poses q (T, n).
+
+    Around a pose the gravity torque acts as a stiffness: negative where the arm is near an
+    unstable equilibrium (an upright link), which the feedback must overcome."""
+    model = robot.model
+    data = model.createData()
+    out = np.empty((len(q), robot.dof, robot.dof))
+    for k, qk in enumerate(q):
+        G = pin.computeGeneralizedGravityDerivatives(model, data, robot.configuration(qk))
+        out[k] = 0.5 * (G + G.T)
+    return out
+
+
+def stiffen_gains(K: NDArray, lam: float, G: NDArray, floor: float = STIFFNESS_FLOOR
+                  ) -> NDArray:
+    """K raised (never lowered) until the feedback's static stiffness dominates gravity's on
+    every pose: ``lambda diag(K) + G >= floor lambda diag(K)``.
+
+    Before anything is learned, the arm is a spring ``lambda K`` (from ``K r`` with
+    ``r = e' + lambda e``) against gravity's stiffness ``G = dg/dq``; near an unstable
+    equilibrium (an inverted chain) that can be negative in a coupled direction no joint's
+    own ``K`` sees, and the arm falls. With ``D = lambda diag(K)`` the condition is
+    ``min eig(D^-1/2 G D^-1/2) >= floor - 1``. Each pass raises the joints of the weakest
+    direction in proportion to their share of it (by at most 25 %), so a joint that takes no
+    part keeps its K.
+    """
+    K = np.array(K, dtype=float)
+    for _ in range(400):
+        inv = 1.0 / np.sqrt(lam * K)
+        w, v = np.linalg.eigh(inv[:, None] * G * inv[None, :])
+        k = int(np.argmin(w[:, 0]))
+        if w[k, 0] >= floor - 1.0:
+            break
+        share = v[k, :, 0] ** 2
+        K *= 1.0 + 0.25 * share / share.max()
+    return K
 
 
 def orbit_torques(robot: Robot, q: NDArray, dq: NDArray, ddq: NDArray) -> NDArray:
@@ -182,15 +248,25 @@ def design_feedback(robots: list[Robot], orbit: tuple[NDArray, NDArray, NDArray]
     idx = orbit_indices(len(orbit[0]))
     q, dq, ddq = (np.asarray(a)[idx] for a in orbit)
     M = np.concatenate([mass_matrices(robot, q) for robot in robots])
+    for k, robot in enumerate(robots):
+        for Mk in M[k * len(q):(k + 1) * len(q)]:
+            require_inertia(robot, Mk, "on the leader's orbit")
     M_inv = np.linalg.inv(M)
     tau = np.max([np.abs(orbit_torques(robot, q, dq, ddq)).max(axis=0) for robot in robots],
                  axis=0)
-    K = np.maximum(BANDWIDTH * np.diagonal(M, axis1=-2, axis2=-1).mean(axis=0),
-                   tau / (design_lambda() * DROOP))
-    K = soften_gains(K, M_inv, RK4_DESIGN_MARGIN / MAX_DT)
-    rate = feedback_rate(K, M_inv)
+    G = np.concatenate([gravity_stiffness(robot, q) for robot in robots])
+    lam = design_lambda()
+    # The least K that holds the arm up before anything is learned (a looser droop, and the
+    # static stiffness against gravity's): softening for RK4 never goes below it; where it
+    # would have to, the step shrinks instead (a heavy chain with light, coupled links).
+    inertial = BANDWIDTH * np.diagonal(M, axis1=-2, axis2=-1).mean(axis=0)
+    floor = 1e-6 * inertial  # a joint that needs no torque on the orbit
+    K = stiffen_gains(np.maximum(inertial, tau / (lam * DROOP)), lam, G)
+    hold = stiffen_gains(np.maximum(tau / (lam * HOLD_DROOP), floor), lam, G)
+    soft = np.maximum(soften_gains(K, M_inv, RK4_DESIGN_MARGIN / MAX_DT), hold)
+    rate = feedback_rate(soft, M_inv)
     dt = largest_stable_step(rate, record_period)
-    return K, (MIN_DT if dt is None else dt), rate
+    return soft, (MIN_DT if dt is None else dt), rate
 
 
 def design_adaptation(K: NDArray, mean_feature_norm2: float) -> tuple[NDArray, NDArray]:
@@ -252,9 +328,23 @@ def mean_feature_norm2(network, Z: NDArray) -> float:
 
 
 __all__ = [
-    "AMPLITUDE", "BANDWIDTH", "FREQUENCY", "RK4_DESIGN_MARGIN", "RK4_REAL_AXIS_LIMIT",
-    "design_adaptation", "design_feedback",
-    "design_lambda", "feedback_rate", "largest_stable_step", "leader_amplitude",
-    "mass_matrices", "mean_feature_norm2", "orbit_poses", "soften_gains", "step_candidates",
+    "AMPLITUDE",
+    "BANDWIDTH",
+    "FREQUENCY",
+    "RK4_DESIGN_MARGIN",
+    "RK4_REAL_AXIS_LIMIT",
+    "design_adaptation",
+    "design_feedback",
+    "design_lambda",
+    "feedback_rate",
+    "gravity_stiffness",
+    "largest_stable_step",
+    "leader_amplitude",
+    "mass_matrices",
+    "mean_feature_norm2",
+    "orbit_poses",
+    "soften_gains",
+    "step_candidates",
+    "stiffen_gains",
     "velocity_limits",
 ]

@@ -17,7 +17,7 @@ from numpy.typing import NDArray
 from . import config as config_mod
 from . import design
 from .config import AUTO
-from .errors import ConfigError, RobotError
+from .errors import ConfigError
 from .graph import Graph, default_edges
 from .heterogeneity import scale_urdf
 from .leader import Leader, default_harmonics, periodic_leader
@@ -133,13 +133,7 @@ def _check_step_size(plant: Plant, K: NDArray, q0: NDArray, dt: float, q_orbit: 
     worst = (0.0, 0)
     for i, robot in enumerate(plant.robots):
         M = plant.mass_matrix(i, q0[i])
-        inertia = np.linalg.eigvalsh(M)
-        if not inertia[0] > 1e-12 * max(inertia[-1], 1e-300):
-            j = int(np.argmin(np.diag(M)))
-            raise RobotError(f"agent {i + 1} ({robot.name}): the mass matrix is singular at "
-                             f"the initial pose (joint '{robot.joint_names[j]}' moves almost "
-                             f"no mass, M_jj = {M[j, j]:.3g}); give its child link a mass "
-                             "and inertia, or lock the joint")
+        design.require_inertia(robot, M, f"for agent {i + 1} at the initial pose")
         M_inv.append(np.linalg.inv(M))
         rate = design.feedback_rate(K, M_inv[-1][None])
         if rate > worst[0]:

@@ -55,6 +55,21 @@ def test_urdf_and_agents_without_verb(tmp_path):
     assert [a["robot"] for a in metrics["agents"]] == ["my_arm"] * 3
 
 
+def test_arm_scenario_is_named_after_the_arm_and_lists_locked_joints(tmp_path, capsys):
+    """`cdl-el --robot panda` runs the generic arm scenario named after the arm (not the
+    paper's), five agents by default, and the summary lists the locked finger joints."""
+    out = tmp_path / "run"
+    assert main(["--robot", "panda", "--duration", "3", "--out", str(out),
+                 "--no-figures"]) == 0
+    printed = capsys.readouterr().out
+    assert printed.startswith("panda  mode=adaptive")
+    assert "locked joints: panda_finger_joint1=0, panda_finger_joint2=0" in printed
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["scenario"] == "panda" and len(metrics["agents"]) == 5
+    assert metrics["agents"][0]["locked_joints"] == {"panda_finger_joint1": 0.0,
+                                                     "panda_finger_joint2": 0.0}
+
+
 def test_set_override_reaches_the_run(tmp_path):
     """--set controller.lambda=4 is in the resolved config of the run."""
     out = tmp_path / "run"

@@ -52,20 +52,26 @@ def test_step_candidates_divide_the_record_period():
 
 @pytest.mark.parametrize("name", ["ur5", "panda", "so101"])
 def test_designed_gains_follow_the_rules(name):
-    """K_j = BANDWIDTH * mean-orbit M_jj (CRBA), unless softened for RK4; Gamma_j / K_j and
-    sigma_j K_j are the same on every joint; the designed step keeps RK4's fastest mode
-    within the margin on the orbit; config.toml records the values the run uses."""
+    """K_j = max(BANDWIDTH * mean-orbit M_jj, max-orbit |RNEA_j| / (lambda DROOP)) (CRBA and
+    RNEA of the nominal arm), unless softened for RK4, which leaves at least half the joints
+    alone; Gamma_j / K_j and sigma_j K_j are the same on every joint; the designed step keeps
+    RK4's fastest mode within the margin on the orbit; config.toml records what the run
+    uses."""
     scn = build(_arm_cfg(name))
     c = scn.config["controller"]
     K, Gamma, sigma = (np.asarray(c[k]) for k in ("K", "Gamma", "sigma"))
     robot = load_robot(name)
-    q = scn.leader.reference(scn.leader.state(np.linspace(0, scn.leader.slowest_period,
-                                                          720)))[0]
-    poses = design.orbit_poses(q)
-    M = np.stack([_crba(robot, qk) for qk in poses])
-    target = design.BANDWIDTH * np.diagonal(M, axis1=1, axis2=2).mean(axis=0)
-    assert np.all(K <= target * (1 + 1e-3))
-    unsoftened = K >= target * (1 - 1e-3)
+    t = np.linspace(0, scn.leader.slowest_period, 720)
+    q, dq, ddq = (a[design.orbit_indices(720)] for a in
+                  scn.leader.reference(scn.leader.state(t)))
+    M = np.stack([_crba(robot, qk) for qk in q])
+    data = robot.model.createData()
+    tau = np.abs(np.stack([pin.rnea(robot.model, data, robot.configuration(a), b, d)
+                           for a, b, d in zip(q, dq, ddq, strict=True)])).max(axis=0)
+    target = np.maximum(design.BANDWIDTH * np.diagonal(M, axis1=1, axis2=2).mean(axis=0),
+                        tau / (c["lambda"] * design.DROOP))
+    assert np.all(target * (1 + 1e-3) >= K)
+    unsoftened = target * (1 - 1e-3) <= K
     assert unsoftened.sum() >= len(K) // 2  # the heavy joints keep their K
     np.testing.assert_allclose(Gamma / K, (Gamma / K)[0], rtol=2e-3)
     np.testing.assert_allclose(sigma * K, design.RIDGE, rtol=2e-3)

@@ -15,7 +15,9 @@ from cdl_el.robots import ROBOTS, load_robot, load_urdf_text, robot_urdf_path
 from cdl_el.scenario import build
 
 EXPECTED_DOF = {"ur3": 6, "ur5": 6, "ur10": 6, "panda": 7, "z1": 6, "xarm7": 7, "so100": 5,
-                "so101": 5, "double_pendulum": 2, "double_pendulum_continuous": 2, "kinova": 6}
+                "so101": 5, "double_pendulum": 2, "double_pendulum_continuous": 2, "kinova": 6,
+                "ur5_gripper": 6, "asr_twodof": 2, "finger_edu": 3, "talos_left_arm": 6,
+                "baxter_left": 7, "baxter_right": 7, "tiago_arm": 7}
 
 
 @pytest.mark.parametrize("name", sorted(ROBOTS))
@@ -23,7 +25,8 @@ def test_registry_arm_loads_with_expected_dof(name):
     """Every listed arm loads fixed-base with its arm joints only (grippers locked)."""
     robot = load_robot(name)
     assert robot.dof == EXPECTED_DOF[name]
-    assert not any("finger" in j or "gripper" in j.lower() for j in robot.joint_names)
+    if name != "finger_edu":  # a finger robot: its finger joints are the arm
+        assert not any("finger" in j or "gripper" in j.lower() for j in robot.joint_names)
     assert robot.model.joints[1].shortname() != "JointModelFreeFlyer"
     # Several agents of the arm share one merged Pinocchio model (appendModel needs unique
     # frame names: the z1 and so100 have a link and a fixed joint of the same name), and
@@ -140,3 +143,62 @@ def test_run_directory_records_per_agent_robots(tmp_path):
     urdf = (out / "robots" / "agent_2.urdf").read_text()
     model = pin.buildModelFromXML(urdf)
     assert model.nv == 6
+
+
+def _urdf(joints: str, links: str) -> str:
+    inertial = ('<inertial><mass value="1"/><inertia ixx="0.01" iyy="0.01" izz="0.01" '
+                'ixy="0" ixz="0" iyz="0"/></inertial>')
+    body = "".join(f'<link name="{n}">{inertial}</link>' for n in links.split())
+    return f'<robot name="t"><link name="base"/>{body}{joints}</robot>'
+
+
+def _joint(name: str, parent: str, child: str, extra: str = "") -> str:
+    return (f'<joint name="{name}" type="revolute"><parent link="{parent}"/><child '
+            f'link="{child}"/><origin xyz="0.1 0 0"/><axis xyz="0 0 1"/><limit lower="-1" '
+            f'upper="1" effort="10" velocity="2"/>{extra}</joint>')
+
+
+def test_mimic_joints_and_their_drive_are_never_independent():
+    """A gripper's drive joint, the knuckles that mimic it and what they move are locked,
+    whatever their names; the arm joints stay."""
+    text = _urdf(_joint("j1", "base", "a") + _joint("j2", "a", "b") + _joint("drive", "b", "c")
+                 + _joint("left_knuckle", "b", "d", '<mimic joint="drive" multiplier="1"/>')
+                 + _joint("tip", "d", "e"), "a b c d e")
+    robot = load_urdf_text(text, "t.urdf")
+    assert robot.joint_names == ["j1", "j2"]
+    assert set(robot.locked) == {"drive", "left_knuckle", "tip"}
+    # Even with no lock pattern at all, a mimic joint is locked.
+    assert load_urdf_text(text, "t.urdf", lock=None).joint_names == ["j1", "j2"]
+
+
+def test_hand_pattern_locks_the_subtree_and_spares_a_finger_robot():
+    """A joint named like a hand locks everything it moves; a URDF that is nothing but
+    "finger" joints keeps them all (finger_edu)."""
+    hand = _urdf(_joint("j1", "base", "a") + _joint("hand_joint", "a", "b")
+                 + _joint("digit_1", "b", "c"), "a b c")
+    assert load_urdf_text(hand, "t.urdf").joint_names == ["j1"]
+    finger = _urdf(_joint("finger_1", "base", "a") + _joint("finger_2", "a", "b"), "a b")
+    assert load_urdf_text(finger, "t.urdf").joint_names == ["finger_1", "finger_2"]
+
+
+def test_chain_selects_one_arm_of_a_tree():
+    """robots.chain ROOT:TIP keeps the joints between those links only; unknown links and a
+    tip off the root's branch are one-line errors."""
+    text = _urdf(_joint("l1", "base", "la") + _joint("l2", "la", "lb") + _joint("r1", "base", "ra")
+                 + _joint("r2", "ra", "rb"), "la lb ra rb")
+    robot = load_urdf_text(text, "t.urdf", chain=("base", "rb"))
+    assert robot.joint_names == ["r1", "r2"] and set(robot.locked) == {"l1", "l2"}
+    with pytest.raises(RobotError, match="link 'nope' is not a link"):
+        load_urdf_text(text, "t.urdf", chain=("base", "nope"))
+    with pytest.raises(RobotError, match="does not hang below"):
+        load_urdf_text(text, "t.urdf", chain=("la", "rb"))
+    baxter = load_robot("baxter_left")
+    assert baxter.joint_names[0] == "left_s0" and "right_s0" in baxter.locked
+
+
+def test_undeclared_namespace_prefix_is_read():
+    """A URDF with tool attributes whose prefix is never declared (drake:...) loads like
+    Pinocchio reads it."""
+    text = _urdf(_joint("j1", "base", "a"), "a").replace(
+        '<link name="a">', '<link name="a" drake:accepting_renamer="true">')
+    assert load_urdf_text(text, "t.urdf").joint_names == ["j1"]

@@ -1,0 +1,64 @@
+"""Every run ends with an honest verdict: an arm that does not track is exit 4 and
+``not_converged`` (never exit 0), and a refused step comes with fixes that work when pasted."""
+
+from __future__ import annotations
+
+import json
+import shlex
+import sys
+from pathlib import Path
+
+import pytest
+
+from cdl_el.cli import EXIT_INPUT, EXIT_NOT_CONVERGED, main
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "benchmarks"))
+from arms import BARS, check_run  # noqa: E402
+
+
+def test_too_weak_arm_is_not_converged(tmp_path, capsys):
+    """UR5s with gains too weak to hold the arm up: exit 4, status not_converged in
+    metrics.json, one stderr line naming the agent, the joint and a cause; the run is kept."""
+    out = tmp_path / "run"
+    code = main(["--robot", "ur5", "--agents", "2", "--duration", "60", "--set",
+                 "controller.K=0.02", "--set", "controller.Gamma=0.01", "--out", str(out),
+                 "--quiet", "--no-figures"])
+    assert code == EXIT_NOT_CONVERGED == 4
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "not converged: agent" in err[0] and "joint" in err[0]
+    assert "likely cause" in err[0]
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["status"] == "not_converged"
+    assert metrics["summary"]["tracking_error_max_after_transient"] > 0.05
+    assert (out / "learned" / "agent_2.npz").is_file()
+
+
+def _fixes(message: str) -> list[list[str]]:
+    """The alternative fixes of a refusal: each ``--set ...`` group after "fix:"."""
+    text = message.split("fix: ", 1)[1]
+    groups = []
+    for part in text.split(", or "):
+        part = part.split(" (")[0]
+        groups.append(shlex.split(part))
+    return groups
+
+
+@pytest.mark.slow
+def test_refused_step_prints_fixes_that_work(tmp_path, capsys):
+    """UR3s with the paper's K = 10 are refused (exit 2, nothing written); each printed fix,
+    pasted after the same command, gives a run that completes, tracks and learns."""
+    base = ["--robot", "ur3", "--agents", "3", "--duration", "60", "--set", "controller.K=10",
+            "--quiet", "--no-figures"]
+    code = main([*base, "--out", str(tmp_path / "refused")])
+    assert code == EXIT_INPUT
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "fix: --set 'controller.K=[" in err
+    assert "the worst of 3" in err and not (tmp_path / "refused").exists()
+    for k, fix in enumerate(_fixes(err)):
+        out = tmp_path / f"fixed{k}"
+        assert main([*base, *fix, "--out", str(out)]) == 0, fix
+        row = check_run(out)
+        assert row["tracking_last_third"] <= BARS["tracking"]
+        assert row["vector_max"] <= BARS["vector"], row["agents"]
+        assert row["loaded_max"] is None or row["loaded_max"] <= BARS["loaded"], row["agents"]
