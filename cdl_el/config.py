@@ -188,12 +188,13 @@ def or_literal(check: Checker, *literals: str) -> Checker:
     """``check``, or one of the given strings (e.g. "orbit", "ready")."""
 
     def wrapped(key: str, v: Any) -> Any:
-        if isinstance(v, str):
-            if v in literals:
-                return v
-            raise ConfigError(key, f"must be {' or '.join(repr(x) for x in literals)} or a "
-                                   f"value, got {v!r}")
-        return check(key, v)
+        if isinstance(v, str) and v in literals:
+            return v
+        try:
+            return check(key, v)
+        except ConfigError as exc:
+            alternatives = " or ".join(repr(x) for x in literals)
+            raise ConfigError(exc.key, f"{exc.detail} (or {alternatives})") from None
 
     return wrapped
 

@@ -26,6 +26,7 @@ class ConfigError(CdlError):
 
     def __init__(self, key: str, message: str) -> None:
         self.key = key
+        self.detail = message
         super().__init__(f"config key '{key}': {message}" if key else message)
 
 

@@ -166,8 +166,12 @@ def evaluate(scn: Scenario, res: SimulationResult, mode: str) -> Evaluation:
 
     settle = [a["estimator_settling_time"] for a in agents]
     status, message = res.status, res.message
-    if status == "completed" and after.any():
-        status, message = verdict(scn, res, track, after, agents)
+    # A verdict needs the transient to be over: a run shorter than metrics.transient (a
+    # smoke test, a first look) is not judged.
+    judged = len(res.t) > 0 and res.t[-1] > mcfg["transient"] + 1e-9
+    if status == "completed" and judged:
+        status, message = verdict(scn, res, track, res.t >= mcfg["transient"] - 1e-9, agents,
+                                  mode)
     metrics = {
         "format_version": METRICS_FORMAT_VERSION,
         "status": status,
@@ -177,6 +181,7 @@ def evaluate(scn: Scenario, res: SimulationResult, mode: str) -> Evaluation:
         "agents": agents,
         "summary": {
             "tolerance": mcfg["tolerance"],
+            "judged": bool(judged),
             "estimator_settling_time_max": (None if any(s is None for s in settle)
                                             else max(settle)),
             "tracking_error_max_after_transient": worst("tracking_error_max_after_transient"),
@@ -202,7 +207,7 @@ def evaluate(scn: Scenario, res: SimulationResult, mode: str) -> Evaluation:
 
 
 def verdict(scn: Scenario, res: SimulationResult, track: NDArray, after: NDArray,
-            agents: list[dict[str, Any]]) -> tuple[str, str]:
+            agents: list[dict[str, Any]], mode: str = "adaptive") -> tuple[str, str]:
     """``("completed", "")``, or ``("not_converged", why)`` when the worst tracking error
     after ``metrics.transient`` exceeds ``metrics.tolerance``.
 
@@ -228,7 +233,10 @@ def verdict(scn: Scenario, res: SimulationResult, track: NDArray, after: NDArray
     weak = (f"the feedback is too weak to hold the arm while the network learns; raise "
             f"controller.K on joint {j + 1} (now {K:.3g}) or controller.Gamma")
     full = net.kind == "trajectory" and entry.get("active_neurons") == net.max_neurons
-    if entry["estimator_settling_time"] is None:
+    if mode == "pd":
+        cause = ("the PD-only baseline learns nothing, and K r alone does not hold the arm "
+                 "on the orbit (the gap the learned model closes)")
+    elif entry["estimator_settling_time"] is None:
         cause = ("its estimator never settled on the leader (check graph.edges and "
                  "estimator.beta1/beta2)")
     elif end_error <= tol:

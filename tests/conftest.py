@@ -54,7 +54,8 @@ def reuse_run(tmp_path_factory, paper_run) -> dict:
 
 @pytest.fixture(scope="session")
 def pd_run(tmp_path_factory) -> dict:
-    """100 s of the PD-only baseline (What = 0, no adaptation)."""
+    """100 s of the PD-only baseline (What = 0, no adaptation): it does not track, and says
+    so (exit 4, not_converged)."""
     out = tmp_path_factory.mktemp("pd") / "run"
-    assert run_cli(["--controller", "pd", "--duration", "100", "--out", str(out)]) == 0
+    assert run_cli(["--controller", "pd", "--duration", "100", "--out", str(out)]) == 4
     return load_run(out)

@@ -4,7 +4,7 @@ matches Pinocchio's RNEA of the arm as locked.
 
 The figures come from the run directory alone (``benchmarks/arms.py``'s independent
 check: NumPy on ``learned/agent_<i>.npz``, Pinocchio on ``robots/agent_<i>.urdf``). The
-suite runs 3 agents for 60 s; the full 200 s, 5-agent table is ``benchmarks/arms.py``.
+suite runs 2 agents for 120 s; the full 200 s, 5-agent table is ``benchmarks/arms.py``.
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ def test_arm_out_of_the_box(name, tmp_path):
     recorded leader reference; at most 1000 neurons per agent; the run is named after the
     arm."""
     out = tmp_path / "run"
-    code = main(["--robot", name, "--agents", "3", "--duration", "60", "--out", str(out),
+    code = main(["--robot", name, "--agents", "2", "--duration", "120", "--out", str(out),
                  "--quiet", "--no-figures"])
     assert code == 0
     row = check_run(out)

@@ -73,3 +73,4 @@ def test_reuse_tracks_like_adaptive_and_beats_pd(paper_run, reuse_run, pd_run):
     assert np.all(reuse <= 1.2 * adaptive), (reuse, adaptive)
     assert np.all(pd >= 20 * reuse), (pd, reuse)
     assert reuse_run["metrics"]["mode"] == "frozen"
+    assert pd_run["metrics"]["status"] == "not_converged"  # the baseline says it fails

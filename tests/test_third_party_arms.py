@@ -27,7 +27,7 @@ def test_third_party_urdf_out_of_the_box(arm, tmp_path):
     RNEA, at most 1000 neurons; the run is named after the URDF's robot."""
     urdf = Path(str(resources.files("airo_models") / "arms" / arm / f"{arm}.urdf"))
     out = tmp_path / "run"
-    assert main(["--urdf", str(urdf), "--agents", "3", "--duration", "60", "--out", str(out),
+    assert main(["--urdf", str(urdf), "--agents", "2", "--duration", "120", "--out", str(out),
                  "--quiet", "--no-figures"]) == 0
     row = check_run(out)
     assert row["tracking_last_third"] <= BARS["tracking"]

@@ -1,0 +1,395 @@
+"""The Python API: run a scenario and look at a run, from a notebook or a script.
+
+    >>> import cdl_el
+    >>> run = cdl_el.run("paper_2dof", duration=20)          # the same job as the CLI
+    >>> run.metrics["status"], run.path
+    >>> H = run.models[0].predict(q, dq)                      # the learned dynamics of agent 1
+    >>> figures = run.figures()                               # matplotlib Figures
+    >>> again = cdl_el.run("paper_2dof", duration=20, reuse=run)   # frozen weights
+    >>> same = cdl_el.load_run(run.path)
+
+:func:`run` is what ``cdl-el run`` does (the CLI is a thin layer over it); errors raise
+the exception classes of :mod:`cdl_el.errors`, and a run that diverges or does not track
+returns normally with its ``status`` (``"diverged"``, ``"not_converged"``) in
+``run.metrics``. Nothing here changes global state: no matplotlib backend is set, no signal
+handler is installed.
+"""
+
+from __future__ import annotations
+
+import json
+import tempfile
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from functools import cached_property
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from .errors import ConfigError, RunDirectoryError
+
+if TYPE_CHECKING:
+    import numpy as np
+    from matplotlib.figure import Figure
+
+    from .learner.learned import LearnedModel
+    from .results import Evaluation
+    from .scenario import Scenario
+
+#: Options that choose the arm (the CLI's --urdf, --robot, ...).
+ARM_OPTIONS = ("urdf", "robot", "agents", "heterogeneity", "seed", "chain")
+
+
+@dataclass(frozen=True)
+class RunOptions:
+    """Everything a run is asked for, from the CLI or from :func:`run`.
+
+    Attributes:
+        config: A TOML file, a bundled scenario name, or None (the paper's scenario, the
+            arm scenario with ``urdf``/``robot``, or the reused run's scenario).
+        duration: Simulated time [s] (overrides ``simulation.duration``).
+        overrides: ``(dotted key, value)`` pairs applied to the config in order.
+        out: Run directory; None: ``runs/<scenario>-<timestamp>`` (CLI) or a fresh
+            temporary directory (API).
+        reuse: A run directory whose learned models are reused with frozen weights.
+        controller: ``"adaptive"`` or ``"pd"`` (the PD-only baseline).
+        urdf, robot, agents, heterogeneity, seed, chain: the arm options.
+        figures: Write ``figures/``.
+    """
+
+    config: str | Path | None = None
+    duration: float | None = None
+    overrides: tuple[tuple[str, Any], ...] = ()
+    out: Path | None = None
+    reuse: Path | None = None
+    controller: str | None = None
+    urdf: Path | None = None
+    robot: str | None = None
+    agents: int | None = None
+    heterogeneity: float | None = None
+    seed: int | None = None
+    chain: str | None = None
+    figures: bool = True
+
+
+@dataclass
+class Run:
+    """A finished run directory: its resolved config, metrics, arrays and learned models.
+
+    Attributes:
+        path: The run directory.
+        config: The resolved config (``config.toml``).
+        metrics: ``metrics.json`` as a dict.
+    """
+
+    path: Path
+    config: dict[str, Any]
+    metrics: dict[str, Any]
+    _evaluation: Evaluation | None = field(default=None, repr=False, compare=False)
+
+    @property
+    def status(self) -> str:
+        """``completed``, ``not_converged``, ``diverged`` or ``interrupted``."""
+        return str(self.metrics["status"])
+
+    @cached_property
+    def trajectory(self) -> dict[str, np.ndarray]:
+        """The recorded arrays of ``trajectory.npz`` (see the README for their shapes)."""
+        import numpy as np
+
+        with np.load(self.path / "trajectory.npz") as f:
+            return {k: f[k] for k in f.files}
+
+    @cached_property
+    def models(self) -> list[LearnedModel]:
+        """The learned model of every agent, agent 1 first (empty for a PD run)."""
+        from .learner import learned
+
+        folder = self.path / "learned"
+        files = sorted(folder.glob("agent_*.npz"), key=lambda p: int(p.stem.split("_")[1]))
+        return [learned.load(p) for p in files]
+
+    def figures(self) -> dict[str, Figure]:
+        """The run's figures as matplotlib Figures, by file name (``fig3_tracking_error``,
+        ...), drawn without pyplot: the global backend is not touched."""
+        from .plots import make_figures
+
+        return make_figures(self.trajectory, self.metrics)
+
+
+def load_run(path: str | Path) -> Run:
+    """The run in directory ``path`` (written by ``cdl-el`` or :func:`run`)."""
+    from . import config as config_mod
+
+    path = Path(path)
+    if not (path / "metrics.json").is_file() or not (path / "config.toml").is_file():
+        raise RunDirectoryError(f"'{path}' is not a run directory (no metrics.json / "
+                                "config.toml / learned/)")
+    try:
+        metrics = json.loads((path / "metrics.json").read_text())
+    except json.JSONDecodeError as exc:
+        raise RunDirectoryError(f"'{path}/metrics.json' is not valid JSON: {exc}") from None
+    version = metrics.get("format_version")
+    from .results import METRICS_FORMAT_VERSION
+
+    if not isinstance(version, int) or version > METRICS_FORMAT_VERSION:
+        raise RunDirectoryError(f"'{path}' has format_version {version!r}; this cdl-el reads "
+                                f"up to {METRICS_FORMAT_VERSION}: upgrade cdl-el")
+    return Run(path, config_mod.read_raw(path / "config.toml"), metrics)
+
+
+def run(config: str | Path | None = None, *, duration: float | None = None,
+        set: Mapping[str, Any] | None = None, out: str | Path | None = None,
+        reuse: Run | str | Path | None = None, controller: str | None = None,
+        quiet: bool = True, figures: bool = True, **arm_options: Any) -> Run:
+    """Run a scenario, as ``cdl-el run`` does, and return the written run.
+
+    Args:
+        config: A TOML file or a bundled scenario name; None: the paper's scenario, or the
+            arm scenario when ``urdf``/``robot`` is given, or the reused run's scenario.
+        duration: Simulated time [s].
+        set: Dotted config keys to values, e.g. ``{"controller.lambda": 4}``.
+        out: The run directory (must not exist); None: a fresh temporary directory.
+        reuse: A :class:`Run` or run directory whose learned models are reused, frozen.
+        controller: ``"pd"`` for the PD-only baseline.
+        quiet: No progress bar and no summary on the console.
+        figures: Write ``figures/``.
+        **arm_options: ``urdf``, ``robot``, ``agents``, ``heterogeneity``, ``seed``,
+            ``chain``: as the CLI's options of the same names.
+
+    Raises:
+        CdlError: bad input (its subclasses name the problem), before any work is done.
+    """
+    unknown = sorted(set_ for set_ in arm_options if set_ not in ARM_OPTIONS)
+    if unknown:
+        raise ConfigError("", f"unknown option(s) {', '.join(unknown)}; valid: "
+                              f"{', '.join(ARM_OPTIONS)}")
+    if controller not in (None, "adaptive", "pd"):
+        raise ConfigError("", f"controller must be 'adaptive' or 'pd', got {controller!r}")
+    options = RunOptions(
+        config=config, duration=duration, overrides=tuple((set or {}).items()),
+        out=Path(out) if out is not None else Path(tempfile.mkdtemp(prefix="cdl-el-")) / "run",
+        reuse=Path(reuse.path if isinstance(reuse, Run) else reuse) if reuse is not None
+        else None, controller=controller, figures=figures,
+        **{k: (Path(v) if k == "urdf" else v) for k, v in arm_options.items()})
+    result, _ = execute(options, progress=None if quiet else _console_progress(options))
+    if not quiet:
+        from .cli import summary_table
+
+        print(summary_table(result.metrics))
+        print(f"run directory: {result.path}")
+    return result
+
+
+def _console_progress(options: RunOptions) -> Callable[[float, float], None]:
+    from tqdm import tqdm
+
+    state: dict[str, Any] = {}
+
+    def progress(t: float, duration: float) -> None:
+        bar = state.get("bar")
+        if bar is None:
+            bar = state["bar"] = tqdm(total=round(duration, 6), unit="s sim",
+                                      bar_format="{l_bar}{bar}| {n:.1f}/{total:.0f} s "
+                                                 "[{elapsed}<{remaining}]")
+            state["last"] = 0.0
+        if t - state["last"] >= duration / 200 or t >= duration - 1e-9:
+            bar.update(t - state["last"])
+            state["last"] = t
+        if t >= duration - 1e-9:
+            bar.close()
+
+    return progress
+
+
+def prepare(options: RunOptions) -> Scenario:
+    """The validated scenario of ``options`` (config, CLI options, arm, reuse), every
+    default and "auto" value resolved; nothing is run or written."""
+    from . import config as config_mod
+    from .scenario import build
+
+    raw, base_dir = _raw_config(options)
+    _apply_options(raw, options)
+    return build(config_mod.validate(raw, base_dir=base_dir))
+
+
+def execute(options: RunOptions, *, progress: Callable[[float, float], None] | None = None,
+            should_stop: Callable[[], bool] | None = None,
+            monitor: Callable[[float, Any, Any], None] | None = None,
+            on_scenario: Callable[[Scenario, Path], Any] | None = None
+            ) -> tuple[Run, Evaluation]:
+    """Prepare, simulate, evaluate and write one run; returns it and its evaluation.
+
+    Args:
+        options: What to run.
+        progress: Called with (simulated time, duration) at every record.
+        should_stop: Polled at every record; True ends the run as "interrupted".
+        monitor: Called at every record with (t, q (N, n), q_ref (n,)).
+        on_scenario: Called once with the scenario and the output directory before the
+            simulation starts (the CLI's live view and interrupt handling use it).
+    """
+    from .learner import learned
+    from .results import evaluate, load_learned_models, write_run
+
+    scn = prepare(options)
+    cfg = scn.config
+    mode = cfg["controller"]["mode"]
+    W0 = centers0 = reused_from = None
+    if mode == "frozen":
+        if options.reuse is None:
+            raise ConfigError("controller.mode", "'frozen' needs --reuse RUN_DIR")
+        models = load_learned_models(options.reuse, scn.N)
+        for i, model in enumerate(models):
+            learned.check_compatible(model, scn.network, scn.n, scn.robots[i].name,
+                                     f"--reuse {options.reuse}/learned/agent_{i + 1}.npz")
+        W0 = [m.weights for m in models]
+        if scn.network.kind == "trajectory":
+            centers0 = [m.centers for m in models]
+        reused_from = str(Path(options.reuse).resolve())
+    out = options.out if options.out is not None else default_out(cfg["scenario"]["name"])
+    if out.exists():
+        raise ConfigError("--out", f"'{out}' already exists; choose another directory")
+    context = on_scenario(scn, out) if on_scenario is not None else None
+    try:
+        sim = cfg["simulation"]
+        duration = sim["duration"]
+        loop = scn.closed_loop(W0=W0, adapt=(mode == "adaptive"), centers0=centers0)
+        res = loop.run(duration, sim["dt"], scn.record_every, scn.window,
+                       sim["divergence_bound"],
+                       progress=None if progress is None else (lambda t: progress(t, duration)),
+                       should_stop=should_stop, monitor=monitor)
+        if progress is not None and res.status != "completed":
+            progress(duration, duration)  # close the bar
+    finally:
+        if context is not None and hasattr(context, "close"):
+            context.close()
+    ev = evaluate(scn, res, mode)
+    ev.metrics["reused_from"] = reused_from
+    write_run(out, scn, ev, figures=options.figures)
+    return Run(out, cfg, ev.metrics, ev), ev
+
+
+def default_out(scenario: str) -> Path:
+    """``runs/<scenario>-<timestamp>`` (with a counter if that exists)."""
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    out = Path("runs") / f"{scenario}-{stamp}"
+    k = 1
+    while out.exists():
+        k += 1
+        out = Path("runs") / f"{scenario}-{stamp}-{k}"
+    return out
+
+
+def _raw_config(options: RunOptions) -> tuple[dict[str, Any], Path]:
+    """The raw config the options start from, and the folder its relative paths are in."""
+    from . import config as config_mod
+
+    if options.config is None and (options.urdf is not None or options.robot is not None):
+        # An arm on its own: the generic arm scenario, named after the arm, designed from
+        # its URDF (not the paper's 2-DOF config and gains).
+        arm = options.robot if options.robot is not None else _urdf_robot_name(options.urdf)
+        return config_mod.arm_preset(arm, options.agents), Path.cwd()
+    if options.config is None and options.reuse is not None:
+        # --reuse RUN alone reruns that run's scenario with its saved models.
+        reused = load_run(options.reuse)
+        if not (Path(options.reuse) / "learned").is_dir():
+            raise RunDirectoryError(f"'{options.reuse}' is not a run directory (no "
+                                    "metrics.json / learned/)")
+        raw = reused.config
+        # Frozen weights learn nothing: the learning window (resolved for that run's
+        # duration) must not refuse a different --duration.
+        raw.get("learning", {}).pop("window", None)
+        return raw, Path(options.reuse)
+    path = config_mod.resolve_config_path(options.config)
+    return config_mod.read_raw(path), path.parent
+
+
+def _urdf_robot_name(path: Path) -> str:
+    """The ``<robot name>`` of a URDF file, else the file's stem (a scenario name only; the
+    file itself is read and checked when the robots are loaded)."""
+    import xml.etree.ElementTree as ET
+
+    try:
+        name = ET.parse(path).getroot().get("name")
+    except (ET.ParseError, OSError):
+        name = None
+    return name or Path(path).stem
+
+
+def _apply_options(raw: dict[str, Any], options: RunOptions) -> None:
+    """Apply the overrides and the arm options to a raw config, in place."""
+    from . import config as config_mod
+    from .graph import default_edges
+
+    for key, value in options.overrides:
+        config_mod.apply_override(raw, key, value)
+    if options.duration is not None:
+        raw.setdefault("simulation", {})["duration"] = options.duration
+    if options.agents is not None and options.agents < 1:
+        raise ConfigError("--agents", f"must be >= 1, got {options.agents}")
+    robots = raw.setdefault("robots", {})
+    src_list = robots.get("urdf", robots.get("name"))
+    old_n = robots.get("agents") or (len(src_list) if isinstance(src_list, list) else 1)
+    if options.urdf is not None and options.robot is not None:
+        raise ConfigError("--robot", "give either --urdf or --robot, not both")
+    if options.heterogeneity is not None:
+        robots["heterogeneity"] = options.heterogeneity
+    if options.chain is not None:
+        robots["chain"] = options.chain
+    if options.seed is not None:
+        raw.setdefault("simulation", {})["seed"] = options.seed
+    if options.urdf is not None or options.robot is not None:
+        robots.pop("urdf", None)
+        robots.pop("name", None)
+        if options.urdf is not None:
+            robots["urdf"] = [str(Path(options.urdf).resolve())]
+        else:
+            robots["name"] = [options.robot]
+        robots["agents"] = options.agents if options.agents is not None else old_n
+    elif options.agents is not None:
+        srcs = robots.get("urdf", robots.get("name", []))
+        srcs = [srcs] if isinstance(srcs, str) else srcs
+        if len(srcs) not in (1, options.agents):
+            raise ConfigError("--agents", f"the config lists {len(srcs)} robots; give --urdf "
+                                          "or --robot to run N copies of one arm")
+        robots["agents"] = options.agents
+    new_n = robots.get("agents")
+    if (options.urdf is not None or options.robot is not None) and "leader" in raw and raw[
+            "leader"].get("A0") is not None:
+        # Another arm may have another DOF: keep the config's explicit leader only if it fits
+        # (checked later); else fall back to the periodic leader around the arm's ready pose.
+        from .world.robots import ROBOTS, load_urdf, parse_chain, robot_urdf_path
+
+        path = options.urdf if options.urdf is not None else robot_urdf_path(options.robot)
+        chain = robots.get("chain")
+        arm = load_urdf(path, lock=robots.get("lock_pattern", config_mod.DEFAULT_LOCK_PATTERN)
+                        or None, lock_values=robots.get("lock"),
+                        chain=parse_chain(chain) if chain is not None else (
+                            ROBOTS[options.robot].chain if options.robot is not None else None))
+        if len(raw["leader"]["A0"]) != 2 * arm.dof:
+            for key in ("A0", "chi0"):
+                raw["leader"].pop(key, None)
+            raw.pop("initial", None)
+            net = raw.get("network", {})
+            for key in ("lower", "upper"):
+                net.pop(key, None)
+    if new_n is not None and new_n != old_n:
+        # A different number of agents: cycle the initial conditions and use the default
+        # topology unless the config's edges still fit.
+        initial = raw.get("initial", {})
+        for key in ("q", "dq"):
+            rows = initial.get(key)
+            if isinstance(rows, list) and rows and isinstance(rows[0], list):
+                initial[key] = [rows[i % len(rows)] for i in range(new_n)]
+        edges = raw.get("graph", {}).get("edges")
+        if edges is not None and (new_n > old_n or any(max(e[:2]) > new_n for e in edges)):
+            raw["graph"]["edges"] = [list(e) for e in default_edges(new_n)]
+    if options.controller is not None:
+        raw.setdefault("controller", {})["mode"] = options.controller
+    if options.reuse is not None:
+        if options.controller == "pd":
+            raise ConfigError("--reuse", "cannot be combined with --controller pd")
+        raw.setdefault("controller", {})["mode"] = "frozen"
+
+
+__all__ = ["Run", "RunOptions", "execute", "load_run", "prepare", "run"]
