@@ -7,7 +7,7 @@
 Every case runs in its own subprocess, so its peak resident memory is its own; "state"
 is the simulator's own memory for the state and per-step buffers, records apart. Speed
 figures are also given as ratios against the plain reference implementation
-(:mod:`cdl_el.reference`) measured in the same session. Cases:
+(:mod:`cdl_el.simulation.reference`) measured in the same session. Cases:
 
 * ``paper``: the paper's scenario, 300 s, dt = 1e-3, recording at 100 Hz and the true H
   evaluated after the run; accuracy = worst tracking error after 50 s and learned-H error.
@@ -64,7 +64,7 @@ def _agents_raw(N: int, duration: float) -> dict:
 
 def _dof_raw(dof: int, duration: float, folder: Path) -> dict:
     from cdl_el import config
-    from cdl_el.planar_arm import planar_chain_urdf
+    from cdl_el.world.planar_arm import planar_chain_urdf
 
     raw = config.read_raw(REPO / "configs" / ("panda_5agents.toml" if dof == 7
                                               else "ur5_5agents.toml"))
@@ -121,8 +121,8 @@ def _worker(case: dict) -> dict:
         return out
     if name == "reference":
         from cdl_el import config
-        from cdl_el.reference import simulate
         from cdl_el.scenario import build
+        from cdl_el.simulation.reference import simulate
 
         scn = build(config.validate(_paper_raw(case["duration"]), REPO))
         ref = simulate(scn.plant, scn.leader, scn.graph, scn.network, scn.gains, scn.q0,

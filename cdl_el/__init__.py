@@ -5,7 +5,7 @@ estimator (layer 1) -> controller + rbf (layer 2) -> simulator -> results -> plo
 The learner (estimator, rbf, controller, learned) never imports Pinocchio or the plant.
 """
 
-from .errors import (
+from cdl_el.errors import (
     CdlError,
     ConfigError,
     GraphError,

@@ -26,15 +26,15 @@ from functools import cached_property
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from .errors import ConfigError, RunDirectoryError
+from cdl_el.errors import ConfigError, RunDirectoryError
 
 if TYPE_CHECKING:
     import numpy as np
     from matplotlib.figure import Figure
 
-    from .learner.learned import LearnedModel
-    from .results import Evaluation
-    from .scenario import Scenario
+    from cdl_el.learner.learned import LearnedModel
+    from cdl_el.results import Evaluation
+    from cdl_el.scenario import Scenario
 
 #: Options that choose the arm (the CLI's --urdf, --robot, ...).
 ARM_OPTIONS = ("urdf", "robot", "agents", "heterogeneity", "seed", "chain")
@@ -103,7 +103,7 @@ class Run:
     @cached_property
     def models(self) -> list[LearnedModel]:
         """The learned model of every agent, agent 1 first (empty for a PD run)."""
-        from .learner import learned
+        from cdl_el.learner import learned
 
         folder = self.path / "learned"
         files = sorted(folder.glob("agent_*.npz"), key=lambda p: int(p.stem.split("_")[1]))
@@ -112,14 +112,14 @@ class Run:
     def figures(self) -> dict[str, Figure]:
         """The run's figures as matplotlib Figures, by file name (``fig3_tracking_error``,
         ...), drawn without pyplot: the global backend is not touched."""
-        from .plots import make_figures
+        from cdl_el.app.plots import make_figures
 
         return make_figures(self.trajectory, self.metrics)
 
 
 def load_run(path: str | Path) -> Run:
     """The run in directory ``path`` (written by ``cdl-el`` or :func:`run`)."""
-    from . import config as config_mod
+    from cdl_el import config as config_mod
 
     path = Path(path)
     if not (path / "metrics.json").is_file() or not (path / "config.toml").is_file():
@@ -130,7 +130,7 @@ def load_run(path: str | Path) -> Run:
     except json.JSONDecodeError as exc:
         raise RunDirectoryError(f"'{path}/metrics.json' is not valid JSON: {exc}") from None
     version = metrics.get("format_version")
-    from .results import METRICS_FORMAT_VERSION
+    from cdl_el.results import METRICS_FORMAT_VERSION
 
     if not isinstance(version, int) or version > METRICS_FORMAT_VERSION:
         raise RunDirectoryError(f"'{path}' has format_version {version!r}; this cdl-el reads "
@@ -174,7 +174,7 @@ def run(config: str | Path | None = None, *, duration: float | None = None,
         **{k: (Path(v) if k == "urdf" else v) for k, v in arm_options.items()})
     result, _ = execute(options, progress=None if quiet else _console_progress(options))
     if not quiet:
-        from .cli import summary_table
+        from cdl_el.app.cli import summary_table
 
         print(summary_table(result.metrics))
         print(f"run directory: {result.path}")
@@ -205,8 +205,8 @@ def _console_progress(options: RunOptions) -> Callable[[float, float], None]:
 def prepare(options: RunOptions) -> Scenario:
     """The validated scenario of ``options`` (config, CLI options, arm, reuse), every
     default and "auto" value resolved; nothing is run or written."""
-    from . import config as config_mod
-    from .scenario import build
+    from cdl_el import config as config_mod
+    from cdl_el.scenario import build
 
     raw, base_dir = _raw_config(options)
     _apply_options(raw, options)
@@ -228,8 +228,8 @@ def execute(options: RunOptions, *, progress: Callable[[float, float], None] | N
         on_scenario: Called once with the scenario and the output directory before the
             simulation starts (the CLI's live view and interrupt handling use it).
     """
-    from .learner import learned
-    from .results import evaluate, load_learned_models, write_run
+    from cdl_el.learner import learned
+    from cdl_el.results import evaluate, load_learned_models, write_run
 
     scn = prepare(options)
     cfg = scn.config
@@ -282,7 +282,7 @@ def default_out(scenario: str) -> Path:
 
 def _raw_config(options: RunOptions) -> tuple[dict[str, Any], Path]:
     """The raw config the options start from, and the folder its relative paths are in."""
-    from . import config as config_mod
+    from cdl_el import config as config_mod
 
     if options.config is None and (options.urdf is not None or options.robot is not None):
         # An arm on its own: the generic arm scenario, named after the arm, designed from
@@ -318,8 +318,8 @@ def _urdf_robot_name(path: Path) -> str:
 
 def _apply_options(raw: dict[str, Any], options: RunOptions) -> None:
     """Apply the overrides and the arm options to a raw config, in place."""
-    from . import config as config_mod
-    from .graph import default_edges
+    from cdl_el import config as config_mod
+    from cdl_el.graph import default_edges
 
     for key, value in options.overrides:
         config_mod.apply_override(raw, key, value)
@@ -358,7 +358,7 @@ def _apply_options(raw: dict[str, Any], options: RunOptions) -> None:
             "leader"].get("A0") is not None:
         # Another arm may have another DOF: keep the config's explicit leader only if it fits
         # (checked later); else fall back to the periodic leader around the arm's ready pose.
-        from .world.robots import ROBOTS, load_urdf, parse_chain, robot_urdf_path
+        from cdl_el.world.robots import ROBOTS, load_urdf, parse_chain, robot_urdf_path
 
         path = options.urdf if options.urdf is not None else robot_urdf_path(options.robot)
         chain = robots.get("chain")

@@ -22,7 +22,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from .errors import ConfigError
+from cdl_el.errors import ConfigError
 
 if sys.version_info >= (3, 11):
     import tomllib

@@ -39,8 +39,7 @@ magnitude; K roughly proportional to the joint's inertia works on every arm trie
   and joint speeds at most :data:`VELOCITY_FRACTION` of the URDF's velocity limits.
 
 This is design-time code on the world side: it reads the nominal Pinocchio model. The
-learner (:mod:`cdl_el.estimator`, :mod:`cdl_el.controller`, :mod:`cdl_el.kernels`) never
-imports it.
+learner (:mod:`cdl_el.learner`) never imports it.
 """
 
 from __future__ import annotations
@@ -49,8 +48,8 @@ import numpy as np
 import pinocchio as pin
 from numpy.typing import NDArray
 
-from .errors import RobotError
-from .robots import Robot
+from cdl_el.errors import RobotError
+from cdl_el.world.robots import Robot
 
 #: Closed-loop bandwidth of the filtered error, K_j / M_jj [1/s].
 BANDWIDTH = 50.0
@@ -311,7 +310,7 @@ def mean_feature_norm2(network, Z: NDArray) -> float:
     """<|S(Z)|^2> over the orbit samples Z (T, 2n) for the network as it will be on the
     orbit: a lattice's own centres, or a trajectory network's centres allocated along the
     samples by its own rule (a new centre wherever none lies within ``spacing``)."""
-    from .rbf import gaussian_features
+    from cdl_el.learner.rbf import gaussian_features
 
     Z = np.asarray(Z, dtype=float)
     if network.kind == "lattice":

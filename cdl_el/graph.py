@@ -15,7 +15,7 @@ from collections.abc import Iterable, Sequence
 import numpy as np
 from numpy.typing import NDArray
 
-from .errors import GraphError
+from cdl_el.errors import GraphError
 
 
 def paper_tree_edges() -> list[tuple[int, int, float]]:

@@ -14,7 +14,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.linalg import expm
 
-from .errors import LeaderError
+from cdl_el.errors import LeaderError
 
 #: Relative tolerance on |Re(lambda)| for Assumption 1.
 REAL_PART_TOL = 1e-9

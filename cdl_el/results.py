@@ -5,7 +5,7 @@ Run directory layout (written under a temporary name, renamed when complete):
     config.toml          the fully resolved config
     metrics.json         summary figures, status, versions, seed, command line
     trajectory.npz       recorded signals (see :data:`TRAJECTORY_KEYS`)
-    learned/agent_<i>.npz  the learned model of agent i (:mod:`cdl_el.learned`)
+    learned/agent_<i>.npz  the learned model of agent i (:mod:`cdl_el.learner.learned`)
     figures/*.png        the paper's figures 3-6 and the estimator errors
 
 The true H is computed here, after the run, from the recorded states (evaluation only).
@@ -26,12 +26,12 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from . import config as config_mod
-from . import learned
-from .errors import RunDirectoryError
-from .npz import write_npz
-from .scenario import Scenario
-from .simulator import SimulationResult
+from cdl_el import config as config_mod
+from cdl_el.errors import RunDirectoryError
+from cdl_el.learner import learned
+from cdl_el.npz import write_npz
+from cdl_el.scenario import Scenario
+from cdl_el.simulation.closed_loop import SimulationResult
 
 METRICS_FORMAT_VERSION = 1
 
@@ -278,7 +278,7 @@ def write_run(out: Path, scn: Scenario, ev: Evaluation, figures: bool = True) ->
             model.save(tmp / "learned" / f"agent_{model.agent}.npz")
         _write_robots(tmp / "robots", scn)
         if figures and len(ev.trajectory["t"]) > 1:
-            from .plots import write_figures
+            from cdl_el.app.plots import write_figures
 
             write_figures(tmp / "figures", ev)
         tmp.rename(out)

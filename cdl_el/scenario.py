@@ -14,17 +14,25 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from . import config as config_mod
-from . import design
-from .config import AUTO
-from .errors import ConfigError
-from .graph import Graph, default_edges
-from .heterogeneity import scale_urdf
-from .leader import Leader, default_harmonics, periodic_leader
-from .plant import Plant
-from .rbf import LatticeRBF, TrajectoryRBF
-from .robots import ROBOTS, Robot, load_urdf, load_urdf_text, parse_chain, robot_urdf_path
-from .simulator import ClosedLoop, Gains
+from cdl_el import config as config_mod
+from cdl_el import design
+from cdl_el.config import AUTO
+from cdl_el.errors import ConfigError
+from cdl_el.graph import Graph, default_edges
+from cdl_el.leader import Leader, default_harmonics, periodic_leader
+from cdl_el.learner.gains import Gains
+from cdl_el.learner.rbf import LatticeRBF, TrajectoryRBF
+from cdl_el.simulation.closed_loop import ClosedLoop
+from cdl_el.world.heterogeneity import scale_urdf
+from cdl_el.world.plant import Plant
+from cdl_el.world.robots import (
+    ROBOTS,
+    Robot,
+    load_urdf,
+    load_urdf_text,
+    parse_chain,
+    robot_urdf_path,
+)
 
 
 @dataclass

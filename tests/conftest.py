@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cdl_el.cli import main
+from cdl_el.app.cli import main
 
 REPO = Path(__file__).resolve().parents[1]
 

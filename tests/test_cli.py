@@ -9,9 +9,9 @@ import sys
 import numpy as np
 import pytest
 
-from cdl_el.cli import main
-from cdl_el.planar_arm import PAPER_ARMS, planar_arm_urdf
+from cdl_el.app.cli import main
 from cdl_el.results import TRAJECTORY_KEYS
+from cdl_el.world.planar_arm import PAPER_ARMS, planar_arm_urdf
 
 
 def test_short_run_writes_complete_run_directory(tmp_path):
@@ -94,7 +94,7 @@ def test_set_override_reaches_the_run(tmp_path):
 def test_bad_input_is_one_line_exit_2_no_run_dir(tmp_path, args, phrase):
     """Exit code 2, a one-line message with the key phrase, no traceback, no run directory."""
     out = tmp_path / "run"
-    proc = subprocess.run([sys.executable, "-m", "cdl_el.cli", *args, "--out", str(out),
+    proc = subprocess.run([sys.executable, "-m", "cdl_el.app.cli", *args, "--out", str(out),
                            "--duration", "1", "--quiet"], capture_output=True, text=True,
                           cwd=tmp_path)
     assert proc.returncode == 2, proc.stderr
@@ -108,7 +108,7 @@ def test_malformed_urdf(tmp_path):
     """A URDF that is not XML is refused with the file named."""
     bad = tmp_path / "bad.urdf"
     bad.write_text("<robot name='x'><link name='a'></robot>")
-    proc = subprocess.run([sys.executable, "-m", "cdl_el.cli", "--urdf", str(bad), "--agents",
+    proc = subprocess.run([sys.executable, "-m", "cdl_el.app.cli", "--urdf", str(bad), "--agents",
                            "1", "--out", str(tmp_path / "run"), "--quiet"],
                           capture_output=True, text=True)
     assert proc.returncode == 2 and "not well-formed XML" in proc.stderr
@@ -117,7 +117,7 @@ def test_malformed_urdf(tmp_path):
 
 def test_debug_shows_traceback(tmp_path):
     """--debug re-raises so the traceback is visible."""
-    proc = subprocess.run([sys.executable, "-m", "cdl_el.cli", "--set", "controller.lamda=1",
+    proc = subprocess.run([sys.executable, "-m", "cdl_el.app.cli", "--set", "controller.lamda=1",
                            "--debug", "--out", str(tmp_path / "r")], capture_output=True,
                           text=True)
     assert proc.returncode != 0 and "Traceback" in proc.stderr

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from cdl_el.controller import control_law, network_features
-from cdl_el.rbf import LatticeRBF, gaussian_features
+from cdl_el.learner.controller import control_law, network_features
+from cdl_el.learner.rbf import LatticeRBF, gaussian_features
 
 
 def test_control_law_matches_equations():

@@ -10,8 +10,8 @@ import pinocchio as pin
 import pytest
 
 from cdl_el import config, design
-from cdl_el.robots import ROBOTS, load_robot
 from cdl_el.scenario import build
+from cdl_el.world.robots import ROBOTS, load_robot
 
 
 def _arm_cfg(name: str, **overrides) -> dict:

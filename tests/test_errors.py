@@ -15,8 +15,8 @@ import pytest
 import tomli_w
 
 from cdl_el import config
-from cdl_el.cli import main
-from cdl_el.planar_arm import PAPER_ARMS, planar_arm_urdf
+from cdl_el.app.cli import main
+from cdl_el.world.planar_arm import PAPER_ARMS, planar_arm_urdf
 
 ONE_DOF_URDF = """<robot name="pendulum">
   <link name="base"/>

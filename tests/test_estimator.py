@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 from scipy.linalg import expm
 
-from cdl_el.estimator import estimator_rhs, estimator_second_derivative
 from cdl_el.graph import Graph, paper_tree_edges
 from cdl_el.leader import Leader
+from cdl_el.learner.estimator import estimator_rhs, estimator_second_derivative
 
 A0 = np.block([[np.zeros((2, 2)), np.eye(2)], [-np.eye(2), np.zeros((2, 2))]])
 

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cdl_el.cli import main
+from cdl_el.app.cli import main
 
 
 def digest(path: Path) -> str:
@@ -47,7 +47,7 @@ def test_divergence_from_a_destabilising_gain(tmp_path, capsys):
 
 
 def _start(args: list[str], cwd: Path) -> tuple[subprocess.Popen, list[bytes]]:
-    proc = subprocess.Popen([sys.executable, "-m", "cdl_el.cli", *args], cwd=cwd,
+    proc = subprocess.Popen([sys.executable, "-m", "cdl_el.app.cli", *args], cwd=cwd,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     chunks: list[bytes] = []
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from cdl_el.kernels import rk4_weight_coefficients
+from cdl_el.learner.kernels import rk4_weight_coefficients
 
 
 @pytest.mark.parametrize("lam", [0.0, 1e-2, 3.0])

@@ -16,8 +16,8 @@ import pinocchio as pin
 import pytest
 from conftest import saved_model_torque
 
-from cdl_el.cli import main
-from cdl_el.planar_arm import planar_chain_urdf
+from cdl_el.app.cli import main
+from cdl_el.world.planar_arm import planar_chain_urdf
 
 REPO = Path(__file__).resolve().parents[1]
 PLANAR = {

@@ -9,9 +9,9 @@ import pinocchio as pin
 import pytest
 import yourdfpy
 
-from cdl_el.planar_arm import PAPER_ARMS, PlanarArmParameters, paper_arm_name, planar_arm_urdf
-from cdl_el.plant import Plant
-from cdl_el.robots import load_urdf
+from cdl_el.world.planar_arm import PAPER_ARMS, PlanarArmParameters, paper_arm_name, planar_arm_urdf
+from cdl_el.world.plant import Plant
+from cdl_el.world.robots import load_urdf
 
 REPO = Path(__file__).resolve().parents[1]
 G = 9.81

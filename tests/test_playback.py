@@ -20,7 +20,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from cdl_el.cli import main
+from cdl_el.app.cli import main
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 pytestmark = pytest.mark.skipif(CHROMIUM is None, reason="no Chromium found (apt-get install "
@@ -52,7 +52,7 @@ def expected_positions(run_dir: Path, agent: int, t: float, index: int,
                        agents: list[int]) -> dict:
     """World positions of agent's moving visuals at time t (Pinocchio FK of recorded q),
     with the playback's base offset for the index-th of the drawn ``agents``."""
-    from cdl_el.playback import base_offset, load_recording
+    from cdl_el.app.playback import base_offset, load_recording
 
     rec = load_recording(run_dir, agents)
     with np.load(run_dir / "trajectory.npz") as f:
@@ -149,7 +149,7 @@ def _free_port() -> int:
 def test_live_server_in_chromium(run_dir, browser, tmp_path):
     """cdl-el play RUN: the live meshcat server serves the same scene and animation."""
     port = _free_port()
-    proc = subprocess.Popen([sys.executable, "-m", "cdl_el.cli", "play", str(run_dir),
+    proc = subprocess.Popen([sys.executable, "-m", "cdl_el.app.cli", "play", str(run_dir),
                              "--port", str(port), "--start", str(START), "--end", str(END),
                              "--fps", str(FPS)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True)
@@ -179,7 +179,7 @@ def test_busy_port_is_a_clear_error(run_dir):
         s.bind(("127.0.0.1", 0))
         s.listen()
         port = s.getsockname()[1]
-        proc = subprocess.run([sys.executable, "-m", "cdl_el.cli", "play", str(run_dir),
+        proc = subprocess.run([sys.executable, "-m", "cdl_el.app.cli", "play", str(run_dir),
                                "--port", str(port)], capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2
     assert f"port {port} is busy" in proc.stderr and "Traceback" not in proc.stderr

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from cdl_el.errors import ConfigError
-from cdl_el.rbf import LatticeRBF, gaussian_features
+from cdl_el.learner.rbf import LatticeRBF, gaussian_features
 
 
 @pytest.mark.parametrize("dim, nodes", [(1, 5), (2, 3), (4, 4), (6, 2)])
@@ -53,7 +53,7 @@ def test_bad_lattice_parameters():
 def test_trajectory_network_with_lattice_centres_matches_dense_within_bound():
     """The truncated network holding the paper lattice's centres gives the dense lattice's
     features to within its stated truncation bound exp(-cutoff^2)."""
-    from cdl_el.rbf import TrajectoryRBF
+    from cdl_el.learner.rbf import TrajectoryRBF
 
     dense = LatticeRBF(4)
     for cutoff in (2.0, 3.0, 4.0):
@@ -71,7 +71,7 @@ def test_trajectory_network_with_lattice_centres_matches_dense_within_bound():
 
 def test_allocation_follows_the_path_and_respects_the_cap():
     """Centres are added only when no centre lies within the spacing; never beyond the cap."""
-    from cdl_el.rbf import TrajectoryRBF, allocate_centres
+    from cdl_el.learner.rbf import TrajectoryRBF, allocate_centres
 
     net = TrajectoryRBF(2, scale=1.0, spacing=0.1, max_neurons=30)
     centers, active = net.initial_state(1)

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from cdl_el import config
-from cdl_el.reference import simulate
 from cdl_el.scenario import build
+from cdl_el.simulation.reference import simulate
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -10,9 +10,9 @@ import pytest
 
 from cdl_el import config
 from cdl_el.errors import RobotError
-from cdl_el.plant import Plant
-from cdl_el.robots import ROBOTS, load_robot, load_urdf_text, robot_urdf_path
 from cdl_el.scenario import build
+from cdl_el.world.plant import Plant
+from cdl_el.world.robots import ROBOTS, load_robot, load_urdf_text, robot_urdf_path
 
 EXPECTED_DOF = {"ur3": 6, "ur5": 6, "ur10": 6, "panda": 7, "z1": 6, "xarm7": 7, "so100": 5,
                 "so101": 5, "double_pendulum": 2, "double_pendulum_continuous": 2, "kinova": 6,
@@ -131,7 +131,7 @@ def test_payload_adds_its_mass():
 
 def test_run_directory_records_per_agent_robots(tmp_path):
     """robots/agent_<i>.urdf and robots/parameters.json hold what each agent used."""
-    from cdl_el.cli import main
+    from cdl_el.app.cli import main
 
     out = tmp_path / "run"
     assert main(["--robot", "ur3", "--agents", "2", "--heterogeneity", "0.1", "--seed", "7",

@@ -84,8 +84,8 @@ def test_both_reference_velocity_variants_track(variant):
 def test_truncated_network_reproduces_dense_closed_loop():
     """20 s of the paper scenario with the dense lattice and with the trajectory network
     holding the same 256 centres (cutoff 5, feature error < 1.4e-11): same q to 1e-7 rad."""
-    from cdl_el.rbf import TrajectoryRBF
-    from cdl_el.simulator import ClosedLoop
+    from cdl_el.learner.rbf import TrajectoryRBF
+    from cdl_el.simulation.closed_loop import ClosedLoop
 
     scn = paper(20.0)
     dense = scn.closed_loop().run(20.0, 1e-3, 10)
@@ -99,7 +99,7 @@ def test_truncated_network_reproduces_dense_closed_loop():
 def test_grouped_merged_models_equal_per_agent_aba():
     """With more joints than one merged model holds, the groups together still equal N
     separate ABA calls, and the true H equals per-agent M qr'' + C qr' + g."""
-    from cdl_el.plant import MAX_MERGED_DOF, Plant
+    from cdl_el.world.plant import MAX_MERGED_DOF, Plant
 
     scn = paper()
     robots = scn.robots * 8  # 40 arms, 80 joints

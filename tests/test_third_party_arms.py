@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from cdl_el.cli import main
+from cdl_el.app.cli import main
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "benchmarks"))

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from cdl_el.cli import EXIT_INPUT, EXIT_NOT_CONVERGED, main
+from cdl_el.app.cli import EXIT_INPUT, EXIT_NOT_CONVERGED, main
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "benchmarks"))

@@ -25,9 +25,9 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from .errors import LearnedModelError
-from .npz import write_npz
-from .rbf import LatticeRBF, TrajectoryRBF, gaussian_features
+from cdl_el.errors import LearnedModelError
+from cdl_el.learner.rbf import LatticeRBF, TrajectoryRBF, gaussian_features
+from cdl_el.npz import write_npz
 
 FORMAT_VERSION = 1
 INPUT_LAYOUT = "q,dq"

@@ -18,8 +18,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from . import __version__
-from .errors import CdlError, ConfigError
+from cdl_el import __version__
+from cdl_el.errors import CdlError, ConfigError
 
 VERBS = ("run", "robots", "play")
 
@@ -65,7 +65,7 @@ def _run_parser() -> argparse.ArgumentParser:
 
 
 def _resolve_config_path(name: str | None) -> Path:
-    from . import config as config_mod
+    from cdl_el import config as config_mod
 
     if name is None:
         return config_mod.bundled_config_path()
@@ -76,8 +76,8 @@ def _resolve_config_path(name: str | None) -> Path:
 
 
 def _apply_cli(raw: dict[str, Any], args: argparse.Namespace) -> None:
-    from . import config as config_mod
-    from .graph import default_edges
+    from cdl_el import config as config_mod
+    from cdl_el.graph import default_edges
 
     for item in args.overrides:
         key, value = config_mod.parse_override(item)
@@ -117,7 +117,7 @@ def _apply_cli(raw: dict[str, Any], args: argparse.Namespace) -> None:
             "leader"].get("A0") is not None:
         # Another arm may have another DOF: keep the config's explicit leader only if it fits
         # (checked later); else fall back to the periodic leader around the arm's ready pose.
-        from .robots import ROBOTS, load_urdf, parse_chain, robot_urdf_path
+        from cdl_el.world.robots import ROBOTS, load_urdf, parse_chain, robot_urdf_path
 
         path = args.urdf if args.urdf is not None else robot_urdf_path(args.robot)
         chain = robots.get("chain")
@@ -213,10 +213,10 @@ class _StopFlag:
 
 def run(args: argparse.Namespace) -> int:
 
-    from . import config as config_mod
-    from . import learned
-    from .results import evaluate, load_learned_models, partial_path, write_run
-    from .scenario import build
+    from cdl_el import config as config_mod
+    from cdl_el.learner import learned
+    from cdl_el.results import evaluate, load_learned_models, partial_path, write_run
+    from cdl_el.scenario import build
 
     if args.config is None and (args.urdf is not None or args.robot is not None):
         # An arm on its own: the generic arm scenario, named after the arm, designed from
@@ -304,7 +304,7 @@ def _live_view(scn):
         import meshcat  # noqa: F401
     except ImportError:
         raise CdlError("--view needs meshcat; pip install 'cdl-el[viz]'") from None
-    from .playback import MeshcatServer, SceneBuilder, live_recording
+    from cdl_el.app.playback import MeshcatServer, SceneBuilder, live_recording
 
     server = MeshcatServer()
     scene = SceneBuilder(server.visualizer(), live_recording(scn.robots, scn.q0))
@@ -351,7 +351,7 @@ def play_command(argv: list[str]) -> int:
         import meshcat  # noqa: F401
     except ImportError:
         raise CdlError("cdl-el play needs meshcat; pip install 'cdl-el[viz]'") from None
-    from .playback import export_html, serve
+    from cdl_el.app.playback import export_html, serve
 
     agents = _agents_list(args.agents)
     if args.html is not None:
@@ -401,7 +401,7 @@ def robots_command(argv: list[str]) -> int:
     p = argparse.ArgumentParser(prog="cdl-el robots",
                                 description="List the example-robot-data arms cdl-el can run.")
     p.parse_args(argv)
-    from .robots import ROBOTS, load_robot
+    from cdl_el.world.robots import ROBOTS, load_robot
 
     rows = []
     for name, spec in sorted(ROBOTS.items()):

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 import yourdfpy
 
-from .errors import RobotError
+from cdl_el.errors import RobotError
 
 #: Joint limits written into the URDF [rad]; wide enough never to bind in the paper's runs.
 JOINT_LIMIT = math.pi

@@ -19,7 +19,7 @@ import numpy as np
 from numba import njit
 from numpy.typing import NDArray
 
-from .rbf import lattice_features, trajectory_features
+from cdl_el.learner.rbf import lattice_features, trajectory_features
 
 
 @njit(cache=True)
@@ -46,13 +46,13 @@ def control_law(
     """All agents' control torques and weight derivatives at weights What = W.
 
     The simulator evaluates the same law stage by stage with RK4's weights in closed form
-    (:mod:`cdl_el.simulator`); this is the law itself, one equation per line.
+    (:mod:`cdl_el.simulation.closed_loop`); this is the law itself, one equation per line.
 
     Args:
         q, dq: (N, n) joint positions and velocities.
         chihat, dchihat: (N, 2n) estimator state and its derivative (layer 1).
         W: (N, n, P) weights, one row of P per joint (What_i^T).
-        S: (N, P) features S(Z_i), Z_i = (q_i, dq_i) (see :mod:`cdl_el.rbf`).
+        S: (N, P) features S(Z_i), Z_i = (q_i, dq_i) (see :mod:`cdl_el.learner.rbf`).
         active: (N,) neurons in use per agent; slots beyond hold S = 0 and W = 0.
         lam, K, Gamma, sigma: gains; K, Gamma and sigma are (n,), one value per joint
             (K the diagonal of the feedback matrix).

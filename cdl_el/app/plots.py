@@ -8,7 +8,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 if TYPE_CHECKING:
-    from .results import Evaluation
+    from cdl_el.results import Evaluation
 
 
 def _plt():

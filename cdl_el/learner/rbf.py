@@ -21,7 +21,7 @@ import numpy as np
 from numba import njit, uint64
 from numpy.typing import ArrayLike, NDArray
 
-from .errors import ConfigError
+from cdl_el.errors import ConfigError
 
 #: Largest full lattice accepted (neurons per agent).
 MAX_NEURONS = 2**22

@@ -20,8 +20,8 @@ import numpy as np
 import pinocchio as pin
 from numpy.typing import NDArray
 
-from .errors import RobotError
-from .robots import Robot
+from cdl_el.errors import RobotError
+from cdl_el.world.robots import Robot
 
 #: ABA in the WORLD convention is about 20 % faster here than the default (same result to
 #: round-off); older Pinocchio without conventions uses its only variant.
@@ -63,7 +63,7 @@ class Plant:
     """N arms with the same number of joints n.
 
     Args:
-        robots: One :class:`~cdl_el.robots.Robot` per agent.
+        robots: One :class:`~cdl_el.world.robots.Robot` per agent.
     """
 
     def __init__(self, robots: Sequence[Robot]) -> None:

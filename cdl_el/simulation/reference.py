@@ -3,8 +3,8 @@
 One function per equation of SPEC sections 3-4, the RBF evaluated by its direct formula
 on the lattice centres, one Pinocchio ABA call per agent, and a textbook RK4 on a dict of
 arrays. It exists to be obviously right and to be the baseline every speed figure of the
-fast path (:mod:`cdl_el.simulator`) is a ratio against; a test proves both give the same
-trajectory. Lattice networks only.
+fast path (:mod:`cdl_el.simulation.closed_loop`) is a ratio against; a test proves both
+give the same trajectory. Lattice networks only.
 """
 
 from __future__ import annotations
@@ -15,11 +15,11 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from .graph import Graph
-from .leader import Leader
-from .plant import Plant
-from .rbf import LatticeRBF, gaussian_features
-from .simulator import Gains
+from cdl_el.graph import Graph
+from cdl_el.leader import Leader
+from cdl_el.learner.gains import Gains
+from cdl_el.learner.rbf import LatticeRBF, gaussian_features
+from cdl_el.world.plant import Plant
 
 
 def estimator_state_rhs(chihat, Ahat, chi0, adjacency, beta1):

@@ -19,9 +19,9 @@ from numba import carray, njit, types
 from numba.extending import intrinsic
 from numpy.typing import NDArray
 
-from .controller import agent_errors, agent_features, dot
-from .estimator import agent_estimator, estimator_second_derivative
-from .rbf import allocate_centres, lattice_factors, lattice_product
+from cdl_el.learner.controller import agent_errors, agent_features, dot
+from cdl_el.learner.estimator import agent_estimator, estimator_second_derivative
+from cdl_el.learner.rbf import allocate_centres, lattice_factors, lattice_product
 
 #: Steps between allocation checks of a trajectory network (10 ms at dt = 1e-3).
 ALLOCATE_EVERY = 10
@@ -512,8 +512,8 @@ def build_workspace(x0: NDArray, N: int, n: int, P: int, *, h: float, gains, net
                     record_every: int, n_rec: int, window: tuple[float, float], bound: float,
                     leader_rows: int) -> Workspace:
     """The workspace of one run: initial state ``x0``, the gains and network design
-    (:class:`~cdl_el.simulator.Gains`, a lattice or trajectory network), the graph's CSR
-    in-edges, the initial centres (N, Pmax, 2n) and active counts, and room for ``n_rec``
+    (:class:`~cdl_el.learner.gains.Gains`, a lattice or trajectory network), the graph's
+    CSR in-edges, the initial centres (N, Pmax, 2n) and active counts, and room for ``n_rec``
     records and ``leader_rows`` leader states."""
     g, net = gains, network
     m = 2 * n

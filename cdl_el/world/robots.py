@@ -25,8 +25,8 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 
-from .config import DEFAULT_LOCK_PATTERN
-from .errors import RobotError
+from cdl_el.config import DEFAULT_LOCK_PATTERN
+from cdl_el.errors import RobotError
 
 
 @dataclass(frozen=True)

@@ -1,8 +1,8 @@
-"""``python -m cdl_el.meshcat_server [--port P]``: meshcat's ZMQ/websocket bridge.
+"""``python -m cdl_el.app.meshcat_server [--port P]``: meshcat's ZMQ/websocket bridge.
 
 The same server as ``meshcat.servers.zmqserver``, plus a fixed web port: without
 ``--port`` a busy default port moves to the next free one (meshcat's behaviour); a busy
-``--port`` fails with one line ``error: ...`` that :class:`cdl_el.playback.MeshcatServer`
+``--port`` fails with one line ``error: ...`` that :class:`cdl_el.app.playback.MeshcatServer`
 turns into a clear message.
 """
 

@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .errors import RobotError
+from cdl_el.errors import RobotError
 
 if TYPE_CHECKING:
     import yourdfpy

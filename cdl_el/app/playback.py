@@ -31,8 +31,8 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 
-from .errors import CdlError, RunDirectoryError
-from .robots import example_robot_data_share
+from cdl_el.errors import CdlError, RunDirectoryError
+from cdl_el.world.robots import example_robot_data_share
 
 #: Spacing of the agents' bases along x [m] (at least; scaled by the arm's reach).
 BASE_SPACING = 1.2
@@ -375,7 +375,7 @@ class MeshcatServer:
     """A meshcat server in a subprocess whose output is drained (so it never blocks)."""
 
     def __init__(self, port: int | None = None) -> None:
-        args = [sys.executable, "-u", "-m", "cdl_el.meshcat_server"]
+        args = [sys.executable, "-u", "-m", "cdl_el.app.meshcat_server"]
         if port is not None:
             args += ["--port", str(port)]
         self.proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,

@@ -6,7 +6,7 @@ State of the whole network, one flat vector:
 
 The hot loop per RK4 step is eight calls: four Pinocchio ABA calls on a merged model (the
 plant's q'' for every agent at once) and four calls of one compiled kernel
-(:func:`cdl_el.kernels.stage_kernel`) that evaluates layer 1 and layer 2 of every agent at
+(:func:`cdl_el.learner.kernels.stage_kernel`) that evaluates layer 1 and layer 2 of every agent at
 the stage state.
 The kernel's first call in a step also completes the previous step, records every
 ``record_every`` steps (with the divergence check and the running sum of What over the
@@ -14,10 +14,10 @@ learning window) and allocates centres of a trajectory network. The leader enter
 through its exact state chi0(t) at the stage times, precomputed per block of steps.
 
 The weights, most of the state, are integrated by the same RK4 in closed form (their ODE
-is linear in What, :func:`cdl_el.kernels.rk4_weight_coefficients`): one read of What per
+is linear in What, :func:`cdl_el.learner.kernels.rk4_weight_coefficients`): one read of What per
 stage and one update per step, instead of four stored stage derivatives.
 ``tests/test_reference.py`` proves the result equals the plain implementation
-(:mod:`cdl_el.reference`). The true H is evaluated after the run.
+(:mod:`cdl_el.simulation.reference`). The true H is evaluated after the run.
 """
 
 from __future__ import annotations
@@ -30,37 +30,15 @@ import numpy as np
 from numpy.typing import NDArray
 from threadpoolctl import threadpool_limits
 
-from . import kernels as kn
-from .graph import Graph
-from .leader import Leader
-from .plant import Plant
-from .rbf import LatticeRBF, TrajectoryRBF
+from cdl_el.graph import Graph
+from cdl_el.leader import Leader
+from cdl_el.learner import kernels as kn
+from cdl_el.learner.gains import Gains
+from cdl_el.learner.rbf import LatticeRBF, TrajectoryRBF
+from cdl_el.world.plant import Plant
 
 #: Steps per precomputed block of leader states.
 LEADER_BLOCK = 2048
-
-
-@dataclass(frozen=True)
-class Gains:
-    """Layer-1 and layer-2 design parameters (SPEC sections 3-4).
-
-    Attributes:
-        beta1, beta2: Estimator consensus gains [1/s].
-        lam: lambda in r = e' + lambda e [1/s].
-        K: Diagonal of the feedback gain, (n,) [N m s/rad].
-        Gamma: Adaptation gain per joint (n,) (joint j's column of What).
-        sigma: sigma-modification (leakage) coefficient per joint (n,); the weights of
-            joint j leak at the rate Gamma_j sigma_j [1/s].
-        use_xhat2: Reference velocity variant: xhat_i2 instead of d/dt xhat_i1.
-    """
-
-    beta1: float
-    beta2: float
-    lam: float
-    K: NDArray
-    Gamma: NDArray
-    sigma: NDArray
-    use_xhat2: bool = False
 
 
 @dataclass

@@ -1,0 +1,1 @@
+"""The application around the library: the command line, figures and browser playback."""
