@@ -112,9 +112,15 @@ class Run:
     def figures(self) -> dict[str, Figure]:
         """The run's figures as matplotlib Figures, by file name (``fig3_tracking_error``,
         ...), drawn without pyplot: the global backend is not touched."""
+        import numpy as np
+
         from cdl_el.app.plots import make_figures
 
-        return make_figures(self.trajectory, self.metrics)
+        orbit = None
+        if (self.path / "orbit.npz").is_file():
+            with np.load(self.path / "orbit.npz") as f:
+                orbit = {k: f[k] for k in f.files}
+        return make_figures(self.trajectory, self.metrics, orbit)
 
 
 def load_run(path: str | Path) -> Run:
@@ -122,6 +128,8 @@ def load_run(path: str | Path) -> Run:
     from cdl_el import config as config_mod
 
     path = Path(path)
+    if not path.is_dir():
+        raise RunDirectoryError(f"run directory '{path}' does not exist")
     if not (path / "metrics.json").is_file() or not (path / "config.toml").is_file():
         raise RunDirectoryError(f"'{path}' is not a run directory (no metrics.json / "
                                 "config.toml / learned/)")
@@ -172,7 +180,7 @@ def run(config: str | Path | None = None, *, duration: float | None = None,
         reuse=Path(reuse.path if isinstance(reuse, Run) else reuse) if reuse is not None
         else None, controller=controller, figures=figures,
         **{k: (Path(v) if k == "urdf" else v) for k, v in arm_options.items()})
-    result, _ = execute(options, progress=None if quiet else _console_progress(options))
+    result, _ = execute(options, progress=None if quiet else console_progress())
     if not quiet:
         from cdl_el.app.cli import summary_table
 
@@ -181,7 +189,8 @@ def run(config: str | Path | None = None, *, duration: float | None = None,
     return result
 
 
-def _console_progress(options: RunOptions) -> Callable[[float, float], None]:
+def console_progress() -> Callable[[float, float], None]:
+    """A progress bar on stderr for :func:`execute`'s ``progress``."""
     from tqdm import tqdm
 
     state: dict[str, Any] = {}
@@ -213,25 +222,27 @@ def prepare(options: RunOptions) -> Scenario:
     return build(config_mod.validate(raw, base_dir=base_dir))
 
 
-def execute(options: RunOptions, *, progress: Callable[[float, float], None] | None = None,
+def execute(options: RunOptions, scenario: Scenario | None = None, *,
+            progress: Callable[[float, float], None] | None = None,
             should_stop: Callable[[], bool] | None = None,
-            monitor: Callable[[float, Any, Any], None] | None = None,
-            on_scenario: Callable[[Scenario, Path], Any] | None = None
+            monitor: Callable[[float, Any, Any], None] | None = None
             ) -> tuple[Run, Evaluation]:
-    """Prepare, simulate, evaluate and write one run; returns it and its evaluation.
+    """Prepare (unless ``scenario`` is given), simulate, evaluate and write one run.
 
     Args:
         options: What to run.
+        scenario: ``prepare(options)``, when the caller has built it already.
         progress: Called with (simulated time, duration) at every record.
         should_stop: Polled at every record; True ends the run as "interrupted".
         monitor: Called at every record with (t, q (N, n), q_ref (n,)).
-        on_scenario: Called once with the scenario and the output directory before the
-            simulation starts (the CLI's live view and interrupt handling use it).
+
+    Returns:
+        The written :class:`Run` and its :class:`~cdl_el.results.Evaluation`.
     """
     from cdl_el.learner import learned
     from cdl_el.results import evaluate, load_learned_models, write_run
 
-    scn = prepare(options)
+    scn = prepare(options) if scenario is None else scenario
     cfg = scn.config
     mode = cfg["controller"]["mode"]
     W0 = centers0 = reused_from = None
@@ -249,24 +260,21 @@ def execute(options: RunOptions, *, progress: Callable[[float, float], None] | N
     out = options.out if options.out is not None else default_out(cfg["scenario"]["name"])
     if out.exists():
         raise ConfigError("--out", f"'{out}' already exists; choose another directory")
-    context = on_scenario(scn, out) if on_scenario is not None else None
-    try:
-        sim = cfg["simulation"]
-        duration = sim["duration"]
-        loop = scn.closed_loop(W0=W0, adapt=(mode == "adaptive"), centers0=centers0)
-        res = loop.run(duration, sim["dt"], scn.record_every, scn.window,
-                       sim["divergence_bound"],
-                       progress=None if progress is None else (lambda t: progress(t, duration)),
-                       should_stop=should_stop, monitor=monitor)
-        if progress is not None and res.status != "completed":
-            progress(duration, duration)  # close the bar
-    finally:
-        if context is not None and hasattr(context, "close"):
-            context.close()
+    sim = cfg["simulation"]
+    duration = sim["duration"]
+    loop = scn.closed_loop(W0=W0, adapt=(mode == "adaptive"), centers0=centers0)
+    res = loop.run(duration, sim["dt"], scn.record_every, scn.window, sim["divergence_bound"],
+                   progress=None if progress is None else (lambda t: progress(t, duration)),
+                   should_stop=should_stop, monitor=monitor)
+    if progress is not None and res.status != "completed":
+        progress(duration, duration)  # the end, for a progress bar to close
     ev = evaluate(scn, res, mode)
     ev.metrics["reused_from"] = reused_from
     write_run(out, scn, ev, figures=options.figures)
-    return Run(out, cfg, ev.metrics, ev), ev
+    # Read back what was written: a Run is its directory, whether just run or loaded.
+    written = load_run(out)
+    written._evaluation = ev
+    return written, ev
 
 
 def default_out(scenario: str) -> Path:
@@ -392,4 +400,5 @@ def _apply_options(raw: dict[str, Any], options: RunOptions) -> None:
         raw.setdefault("controller", {})["mode"] = "frozen"
 
 
-__all__ = ["Run", "RunOptions", "execute", "load_run", "prepare", "run"]
+__all__ = ["Run", "RunOptions", "console_progress", "default_out", "execute", "load_run",
+           "prepare", "run"]

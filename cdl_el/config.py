@@ -431,6 +431,16 @@ def bundled_config_path(name: str = DEFAULT_SCENARIO) -> Path:
     return path
 
 
+def resolve_config_path(name: str | Path | None) -> Path:
+    """A TOML file, or the bundled scenario of that name (None: the paper's)."""
+    if name is None:
+        return bundled_config_path()
+    path = Path(name)
+    if path.suffix == ".toml" or path.exists():
+        return path
+    return bundled_config_path(str(name))
+
+
 def bundled_scenarios() -> list[str]:
     folder = Path(str(resources.files("cdl_el") / "data" / "configs"))
     return sorted(p.stem for p in folder.glob("*.toml"))

@@ -5,6 +5,7 @@ Run directory layout (written under a temporary name, renamed when complete):
     config.toml          the fully resolved config
     metrics.json         summary figures, status, versions, seed, command line
     trajectory.npz       recorded signals (see :data:`TRAJECTORY_KEYS`)
+    orbit.npz            the saved models and RNEA on the leader's orbit (t, H_hat, H_rnea)
     learned/agent_<i>.npz  the learned model of agent i (:mod:`cdl_el.learner.learned`)
     figures/*.png        the paper's figures 3-6 and the estimator errors
 
@@ -130,7 +131,7 @@ def evaluate(scn: Scenario, res: SimulationResult, mode: str) -> Evaluation:
         chi_o = chi[win] if win.any() else chi
         qo, dqo, ddqo = leader.reference(chi_o)
         H_rnea = np.stack([plant.inverse_dynamics(i, qo, dqo, ddqo) for i in range(scn.N)], 1)
-        H_hat = np.stack([m.evaluate(qo, dqo) for m in models], 1)
+        H_hat = np.stack([m.predict(qo, dqo) for m in models], 1)
         orbit = {"t": t_orbit, "H_rnea": H_rnea, "H_hat": H_hat}
 
     agents = []
@@ -274,6 +275,8 @@ def write_run(out: Path, scn: Scenario, ev: Evaluation, figures: bool = True) ->
         (tmp / "config.toml").write_text(config_mod.to_toml(scn.config))
         (tmp / "metrics.json").write_text(json.dumps(_jsonable(ev.metrics), indent=2) + "\n")
         write_npz(tmp / "trajectory.npz", ev.trajectory, compress=True)
+        if ev.orbit:
+            write_npz(tmp / "orbit.npz", ev.orbit, compress=True)
         for model in ev.models:
             model.save(tmp / "learned" / f"agent_{model.agent}.npz")
         _write_robots(tmp / "robots", scn)

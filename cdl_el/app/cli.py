@@ -13,12 +13,12 @@ import os
 import shutil
 import signal
 import sys
-import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 from cdl_el import __version__
+from cdl_el.api import RunOptions
 from cdl_el.errors import CdlError, ConfigError
 
 VERBS = ("run", "robots", "play")
@@ -64,115 +64,6 @@ def _run_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _resolve_config_path(name: str | None) -> Path:
-    from cdl_el import config as config_mod
-
-    if name is None:
-        return config_mod.bundled_config_path()
-    path = Path(name)
-    if path.suffix == ".toml" or path.exists():
-        return path
-    return config_mod.bundled_config_path(name)
-
-
-def _apply_cli(raw: dict[str, Any], args: argparse.Namespace) -> None:
-    from cdl_el import config as config_mod
-    from cdl_el.graph import default_edges
-
-    for item in args.overrides:
-        key, value = config_mod.parse_override(item)
-        config_mod.apply_override(raw, key, value)
-    if args.duration is not None:
-        raw.setdefault("simulation", {})["duration"] = args.duration
-    if args.agents is not None and args.agents < 1:
-        raise ConfigError("--agents", f"must be >= 1, got {args.agents}")
-    robots = raw.setdefault("robots", {})
-    src_list = robots.get("urdf", robots.get("name"))
-    old_n = robots.get("agents") or (len(src_list) if isinstance(src_list, list) else 1)
-    if args.urdf is not None and args.robot is not None:
-        raise ConfigError("--robot", "give either --urdf or --robot, not both")
-    if args.heterogeneity is not None:
-        robots["heterogeneity"] = args.heterogeneity
-    if args.chain is not None:
-        robots["chain"] = args.chain
-    if args.seed is not None:
-        raw.setdefault("simulation", {})["seed"] = args.seed
-    if args.urdf is not None or args.robot is not None:
-        robots.pop("urdf", None)
-        robots.pop("name", None)
-        if args.urdf is not None:
-            robots["urdf"] = [str(args.urdf.resolve())]
-        else:
-            robots["name"] = [args.robot]
-        robots["agents"] = args.agents if args.agents is not None else old_n
-    elif args.agents is not None:
-        srcs = robots.get("urdf", robots.get("name", []))
-        srcs = [srcs] if isinstance(srcs, str) else srcs
-        if len(srcs) not in (1, args.agents):
-            raise ConfigError("--agents", f"the config lists {len(srcs)} robots; give --urdf "
-                                          "or --robot to run N copies of one arm")
-        robots["agents"] = args.agents
-    new_n = robots.get("agents")
-    if (args.urdf is not None or args.robot is not None) and "leader" in raw and raw[
-            "leader"].get("A0") is not None:
-        # Another arm may have another DOF: keep the config's explicit leader only if it fits
-        # (checked later); else fall back to the periodic leader around the arm's ready pose.
-        from cdl_el.world.robots import ROBOTS, load_urdf, parse_chain, robot_urdf_path
-
-        path = args.urdf if args.urdf is not None else robot_urdf_path(args.robot)
-        chain = robots.get("chain")
-        arm = load_urdf(path, lock=robots.get("lock_pattern", config_mod.DEFAULT_LOCK_PATTERN)
-                        or None, lock_values=robots.get("lock"),
-                        chain=parse_chain(chain) if chain is not None else (
-                            ROBOTS[args.robot].chain if args.robot is not None else None))
-        if len(raw["leader"]["A0"]) != 2 * arm.dof:
-            for key in ("A0", "chi0"):
-                raw["leader"].pop(key, None)
-            raw.pop("initial", None)
-            net = raw.get("network", {})
-            for key in ("lower", "upper"):
-                net.pop(key, None)
-    if new_n is not None and new_n != old_n:
-        # A different number of agents: cycle the initial conditions and use the default
-        # topology unless the config's edges still fit.
-        initial = raw.get("initial", {})
-        for key in ("q", "dq"):
-            rows = initial.get(key)
-            if isinstance(rows, list) and rows and isinstance(rows[0], list):
-                initial[key] = [rows[i % len(rows)] for i in range(new_n)]
-        edges = raw.get("graph", {}).get("edges")
-        if edges is not None and (new_n > old_n or any(max(e[:2]) > new_n for e in edges)):
-            raw["graph"]["edges"] = [list(e) for e in default_edges(new_n)]
-    if args.controller is not None:
-        raw.setdefault("controller", {})["mode"] = args.controller
-    if args.reuse is not None:
-        if args.controller == "pd":
-            raise ConfigError("--reuse", "cannot be combined with --controller pd")
-        raw.setdefault("controller", {})["mode"] = "frozen"
-
-
-def _urdf_robot_name(path: Path) -> str:
-    """The ``<robot name>`` of a URDF file, else the file's stem (a scenario name only; the
-    file itself is read and checked when the robots are loaded)."""
-    import xml.etree.ElementTree as ET
-
-    try:
-        name = ET.parse(path).getroot().get("name")
-    except (ET.ParseError, OSError):
-        name = None
-    return name or Path(path).stem
-
-
-def _default_out(scenario: str) -> Path:
-    stamp = time.strftime("%Y%m%d-%H%M%S")
-    out = Path("runs") / f"{scenario}-{stamp}"
-    k = 1
-    while out.exists():
-        k += 1
-        out = Path("runs") / f"{scenario}-{stamp}-{k}"
-    return out
-
-
 class _StopFlag:
     """First SIGINT/SIGTERM asks the loop to stop after the current step; a second exits.
 
@@ -211,88 +102,55 @@ class _StopFlag:
         return self.requested
 
 
-def run(args: argparse.Namespace) -> int:
-
+def options_from(args: argparse.Namespace) -> RunOptions:
+    """The run options of the parsed command line (``--set`` values parsed as TOML)."""
     from cdl_el import config as config_mod
-    from cdl_el.learner import learned
-    from cdl_el.results import evaluate, load_learned_models, partial_path, write_run
-    from cdl_el.scenario import build
 
-    if args.config is None and (args.urdf is not None or args.robot is not None):
-        # An arm on its own: the generic arm scenario, named after the arm, designed from
-        # its URDF (not the paper's 2-DOF config and gains).
-        raw = config_mod.arm_preset(args.robot if args.robot is not None else
-                                    _urdf_robot_name(args.urdf), args.agents)
-        base_dir = Path.cwd()
-    else:
-        cfg_path = _resolve_config_path(args.config)
-        raw = config_mod.read_raw(cfg_path)
-        base_dir = cfg_path.parent
-    _apply_cli(raw, args)
-    scn = build(config_mod.validate(raw, base_dir=base_dir))
-    cfg = scn.config
-    mode = cfg["controller"]["mode"]
-    W0 = None
-    centers0 = None
-    reused_from = None
-    if mode == "frozen":
-        if args.reuse is None:
-            raise ConfigError("controller.mode", "'frozen' needs --reuse RUN_DIR")
-        models = load_learned_models(args.reuse, scn.N)
-        for i, model in enumerate(models):
-            learned.check_compatible(model, scn.network, scn.n, scn.robots[i].name,
-                                     f"--reuse {args.reuse}/learned/agent_{i + 1}.npz")
-        W0 = [m.weights for m in models]
-        if scn.network.kind == "trajectory":
-            centers0 = [m.centers for m in models]
-        reused_from = str(Path(args.reuse).resolve())
-    out = args.out if args.out is not None else _default_out(cfg["scenario"]["name"])
+    return RunOptions(
+        config=args.config, duration=args.duration,
+        overrides=tuple(config_mod.parse_override(item) for item in args.overrides),
+        out=args.out, reuse=args.reuse, controller=args.controller, urdf=args.urdf,
+        robot=args.robot, agents=args.agents, heterogeneity=args.heterogeneity,
+        seed=args.seed, chain=args.chain, figures=not args.no_figures)
+
+
+def run(args: argparse.Namespace) -> int:
+    """``cdl-el run``: :func:`cdl_el.api.execute` with a progress bar, Ctrl-C handling, the
+    optional live view, the summary and the exit code."""
+    from dataclasses import replace
+
+    from cdl_el.api import console_progress, default_out, execute, prepare
+    from cdl_el.results import partial_path
+
+    options = options_from(args)
+    scn = prepare(options)
+    out = options.out if options.out is not None else default_out(
+        scn.config["scenario"]["name"])
     if out.exists():
         raise ConfigError("--out", f"'{out}' already exists; choose another directory")
-
-    sim = cfg["simulation"]
-    duration = sim["duration"]
-    bar = None
-    if not args.quiet:
-        from tqdm import tqdm
-
-        bar = tqdm(total=round(duration, 6), unit="s sim", file=sys.stderr,
-                   bar_format="{l_bar}{bar}| {n:.1f}/{total:.0f} s [{elapsed}<{remaining}]")
-    last = [0.0]
-
-    def progress(t: float) -> None:
-        if bar is not None and (t - last[0] >= duration / 200 or t >= duration - 1e-9):
-            bar.update(t - last[0])
-            last[0] = t
-
-    monitor, server = None, None
-    if args.view:
-        monitor, server = _live_view(scn)
+    monitor, server = _live_view(scn) if args.view else (None, None)
     with _StopFlag(partial=partial_path(out)) as stop:
         try:
-            loop = scn.closed_loop(W0=W0, adapt=(mode == "adaptive"), centers0=centers0)
-            res = loop.run(duration, sim["dt"], scn.record_every, scn.window,
-                           sim["divergence_bound"], progress=progress, should_stop=stop,
-                           monitor=monitor)
+            result, _ = execute(replace(options, out=out), scn,
+                                progress=None if args.quiet else console_progress(),
+                                should_stop=stop, monitor=monitor)
         finally:
             if server is not None:
                 server.close()
-        if bar is not None:
-            bar.close()
-        ev = evaluate(scn, res, mode)
-        ev.metrics["reused_from"] = reused_from
-        write_run(out, scn, ev, figures=not args.no_figures)
+    metrics = result.metrics
     if not args.quiet:
-        print(summary_table(ev.metrics))
+        print(summary_table(metrics))
         print(f"run directory: {out}")
-    if res.status == "diverged":
-        sys.stderr.write(f"cdl-el: error: {res.message}; partial results kept in {out}\n")
+    status = metrics["status"]
+    if status == "diverged":
+        sys.stderr.write(f"cdl-el: error: {metrics['message']}; partial results kept in "
+                         f"{out}\n")
         return EXIT_DIVERGED
-    if res.status == "interrupted":
-        sys.stderr.write(f"cdl-el: {res.message}; partial results kept in {out}\n")
+    if status == "interrupted":
+        sys.stderr.write(f"cdl-el: {metrics['message']}; partial results kept in {out}\n")
         return EXIT_INTERRUPTED
-    if ev.metrics["status"] == "not_converged":
-        sys.stderr.write(f"cdl-el: {ev.metrics['message']}; results kept in {out}\n")
+    if status == "not_converged":
+        sys.stderr.write(f"cdl-el: {metrics['message']}; results kept in {out}\n")
         return EXIT_NOT_CONVERGED
     return EXIT_OK
 

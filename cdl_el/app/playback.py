@@ -152,16 +152,12 @@ def configuration(model: pin.Model, theta: np.ndarray) -> np.ndarray:
 
 
 def _label_png(text: str) -> bytes:
-    import matplotlib
+    from matplotlib.figure import Figure  # no pyplot: the global backend stays as it is
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig = plt.figure(figsize=(2.0, 0.5), dpi=100)
+    fig = Figure(figsize=(2.0, 0.5), dpi=100)
     fig.text(0.5, 0.5, text, ha="center", va="center", fontsize=20, color="black")
     buf = io.BytesIO()
     fig.savefig(buf, format="png", transparent=True)
-    plt.close(fig)
     return buf.getvalue()
 
 

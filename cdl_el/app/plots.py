@@ -1,4 +1,9 @@
-"""The paper's figures 3-6 and the estimator errors, as PNG files (matplotlib, Agg)."""
+"""The paper's figures 3-6 and the estimator errors (matplotlib).
+
+The figures are :class:`matplotlib.figure.Figure` objects made without pyplot, so neither
+the global backend nor pyplot's figure list is touched (inline plots in a notebook keep
+working); :func:`write_figures` saves them as PNG.
+"""
 
 from __future__ import annotations
 
@@ -8,37 +13,45 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 if TYPE_CHECKING:
+    from matplotlib.figure import Figure
+
     from cdl_el.results import Evaluation
 
 
-def _plt():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
 def write_figures(folder: Path, ev: Evaluation) -> list[Path]:
-    """Write fig3..fig6 and the estimator errors into ``folder``; returns the paths."""
-    plt = _plt()
+    """Write fig3..fig6 and the estimator errors into ``folder`` as PNG; returns the paths."""
     folder.mkdir(parents=True, exist_ok=True)
-    tr = ev.trajectory
+    paths = []
+    for name, fig in make_figures(ev.trajectory, ev.metrics, ev.orbit).items():
+        path = folder / f"{name}.png"
+        fig.savefig(path, dpi=110)
+        paths.append(path)
+    return paths
+
+
+def make_figures(tr: dict[str, np.ndarray], metrics: dict,
+                 orbit: dict[str, np.ndarray] | None = None) -> dict[str, Figure]:
+    """The figures of a run, by name: ``fig3_tracking_error``, ``fig4_joint_tracking``,
+    ``fig5_weight_convergence``, ``fig6_learned_dynamics`` (with ``orbit``: the saved model
+    and RNEA on the leader's orbit) and ``estimator_errors``."""
+    from matplotlib import colormaps
+    from matplotlib.figure import Figure
+
     t = tr["t"]
     N, n = tr["q"].shape[1], tr["q"].shape[2]
-    colors = plt.cm.tab10(np.arange(N) % 10)
-    paths = []
+    colors = colormaps["tab10"](np.arange(N) % 10)
+    figures: dict[str, Figure] = {}
+
+    def subplots(*shape, **kw):
+        fig = Figure(figsize=kw.pop("figsize"))
+        return fig, fig.subplots(*shape, **kw)
 
     def save(fig, name):
-        path = folder / name
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
-        paths.append(path)
+        figures[name.removesuffix(".png")] = fig
 
     # Fig. 3: tracking error per agent.
     err = np.linalg.norm(tr["q"] - tr["q_leader"][:, None, :], axis=2)
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    fig, axes = subplots(1, 2, figsize=(11, 4))
     for i in range(N):
         axes[0].plot(t, err[:, i], color=colors[i], lw=1, label=f"agent {i + 1}")
         axes[1].semilogy(t, np.maximum(err[:, i], 1e-12), color=colors[i], lw=1)
@@ -54,7 +67,7 @@ def write_figures(folder: Path, ev: Evaluation) -> list[Path]:
     save(fig, "fig3_tracking_error.png")
 
     # Fig. 4: joint angles vs estimator vs leader.
-    fig, axes = plt.subplots(n, 1, figsize=(11, 2.6 * n), sharex=True, squeeze=False)
+    fig, axes = subplots(n, 1, figsize=(11, 2.6 * n), sharex=True, squeeze=False)
     shown = t <= min(t[-1], 20.0)
     for j in range(n):
         ax = axes[j, 0]
@@ -73,7 +86,7 @@ def write_figures(folder: Path, ev: Evaluation) -> list[Path]:
     save(fig, "fig4_joint_tracking.png")
 
     # Fig. 5: NN weight convergence (norm of each joint's weight vector).
-    fig, axes = plt.subplots(1, n, figsize=(5.5 * n, 4), squeeze=False)
+    fig, axes = subplots(1, n, figsize=(5.5 * n, 4), squeeze=False)
     for j in range(n):
         ax = axes[0, j]
         for i in range(N):
@@ -86,10 +99,10 @@ def write_figures(folder: Path, ev: Evaluation) -> list[Path]:
     save(fig, "fig5_weight_convergence.png")
 
     # Fig. 6: learned Hhat (saved Wbar, on the leader's orbit) vs the true H (RNEA).
-    if ev.orbit:
-        to, Hh, Ht = ev.orbit["t"], ev.orbit["H_hat"], ev.orbit["H_rnea"]
-        last = to >= to[-1] - ev.metrics["summary"]["tail_duration"]
-        fig, axes = plt.subplots(N, n, figsize=(5.5 * n, 1.9 * N + 0.6), sharex=True,
+    if orbit:
+        to, Hh, Ht = orbit["t"], orbit["H_hat"], orbit["H_rnea"]
+        last = to >= to[-1] - metrics["summary"]["tail_duration"]
+        fig, axes = subplots(N, n, figsize=(5.5 * n, 1.9 * N + 0.6), sharex=True,
                                  squeeze=False)
         for i in range(N):
             for j in range(n):
@@ -107,7 +120,7 @@ def write_figures(folder: Path, ev: Evaluation) -> list[Path]:
         save(fig, "fig6_learned_dynamics.png")
 
     # Estimator errors (Theorem 1).
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    fig, axes = subplots(1, 2, figsize=(11, 4))
     for i in range(N):
         axes[0].semilogy(t, np.maximum(tr["chi_error"][:, i], 1e-16), color=colors[i], lw=1,
                          label=f"agent {i + 1}")
@@ -122,4 +135,4 @@ def write_figures(folder: Path, ev: Evaluation) -> list[Path]:
         ax.set_xlim(t[0], min(t[-1], 40.0))
     fig.tight_layout()
     save(fig, "estimator_errors.png")
-    return paths
+    return figures

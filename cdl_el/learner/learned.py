@@ -21,16 +21,19 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from cdl_el.errors import LearnedModelError
-from cdl_el.learner.rbf import LatticeRBF, TrajectoryRBF, gaussian_features
+from cdl_el.learner.features import INPUT_LAYOUT, gaussian_features, pack_z
 from cdl_el.npz import write_npz
 
+if TYPE_CHECKING:
+    from cdl_el.learner.rbf import LatticeRBF, TrajectoryRBF
+
 FORMAT_VERSION = 1
-INPUT_LAYOUT = "q,dq"
 
 
 @dataclass
@@ -57,9 +60,10 @@ class LearnedModel:
     def num_neurons(self) -> int:
         return self.weights.shape[0]
 
-    def evaluate(self, q: ArrayLike, dq: ArrayLike) -> NDArray:
-        """Hhat(q, dq) for (T, n) or (n,) inputs [N m]."""
-        Z = np.concatenate([np.asarray(q, dtype=float), np.asarray(dq, dtype=float)], axis=-1)
+    def predict(self, q: ArrayLike, dq: ArrayLike) -> NDArray:
+        """Hhat(q, dq) = Wbar^T S(Z), Z = (q, q'), for (T, n) or (n,) inputs: (T, n) [N m]
+        (T = 1 for a single pose). NumPy alone."""
+        Z = np.atleast_2d(pack_z(q, dq))
         return gaussian_features(Z, self.centers, self.eta) @ self.weights
 
     def save(self, path: str | Path) -> None:

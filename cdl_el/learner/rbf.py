@@ -22,6 +22,7 @@ from numba import njit, uint64
 from numpy.typing import ArrayLike, NDArray
 
 from cdl_el.errors import ConfigError
+from cdl_el.learner.features import gaussian_features, pack_z  # noqa: F401 (re-exported)
 
 #: Largest full lattice accepted (neurons per agent).
 MAX_NEURONS = 2**22
@@ -132,38 +133,6 @@ class LatticeRBF:
         out = np.empty(self.num_neurons)
         lattice_features(np.ascontiguousarray(z, dtype=float), self.grid, self.inv_eta2, out)
         return out
-
-
-def gaussian_features(Z: ArrayLike, centers: ArrayLike, eta: ArrayLike) -> NDArray:
-    """S_k(Z) = exp(-sum_d ((Z_d - c_kd) / eta_kd)^2) for a batch of inputs.
-
-    The format of a saved learned model; needs nothing but NumPy.
-
-    Args:
-        Z: (T, d) or (d,) inputs.
-        centers: (P, d) centres.
-        eta: width broadcastable to (P, d).
-
-    Returns:
-        (T, P) or (P,) features.
-    """
-    Z = np.asarray(Z, dtype=float)
-    centers = np.asarray(centers, dtype=float)
-    inv = 1.0 / np.broadcast_to(np.asarray(eta, dtype=float), centers.shape) ** 2
-    single = Z.ndim == 1
-    Z = np.atleast_2d(Z)
-    # sum_d (Z_d - c_kd)^2 / eta_kd^2 expanded into three matrix products (no (T, P, d)
-    # temporary); the cancellation error is ~1e-15 of |Z / eta|^2, far below the features'
-    # use. Clipped at 0 where rounding makes a zero distance slightly negative.
-    const = np.sum(centers**2 * inv, axis=1)
-    scaled = (centers * inv).T
-    out = np.empty((Z.shape[0], centers.shape[0]))
-    chunk = max(1, int(1e6 // max(1, centers.shape[0])))  # bounds the (chunk, P) temporaries
-    for lo in range(0, Z.shape[0], chunk):
-        z = Z[lo : lo + chunk]
-        exponent = (z**2) @ inv.T - 2.0 * (z @ scaled) + const
-        out[lo : lo + chunk] = np.exp(-np.maximum(exponent, 0.0))
-    return out[0] if single else out
 
 
 @njit(cache=True, inline="always")
