@@ -265,7 +265,7 @@ def execute(options: RunOptions, scenario: Scenario | None = None, *,
     loop = scn.closed_loop(W0=W0, adapt=(mode == "adaptive"), centers0=centers0)
     res = loop.run(duration, sim["dt"], scn.record_every, scn.window, sim["divergence_bound"],
                    progress=None if progress is None else (lambda t: progress(t, duration)),
-                   should_stop=should_stop, monitor=monitor)
+                   should_stop=should_stop, monitor=monitor, timeline=scn.timeline())
     if progress is not None and res.status != "completed":
         progress(duration, duration)  # the end, for a progress bar to close
     ev = evaluate(scn, res, mode)

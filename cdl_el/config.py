@@ -309,6 +309,18 @@ SCHEMA: dict[str, dict[str, tuple[Checker, Any]]] = {
 }
 
 
+def learning_window(window: list[float] | None, duration: float) -> tuple[float, float]:
+    """``learning.window`` as (t_a, t_b) [s]: as given, or the last third of the run (None,
+    the default "last_third")."""
+    if window is None:
+        return 2.0 * duration / 3.0, duration
+    return float(window[0]), float(window[1])
+
+
+#: Top-level keys that are not sections: the run's timeline (:mod:`cdl_el.events`).
+TOP_LEVEL = ("events",)
+
+
 def _suggest(name: str, options: list[str]) -> str:
     close = difflib.get_close_matches(name, options, n=1, cutoff=0.5)
     return f"; did you mean '{close[0]}'?" if close else f"; valid keys: {', '.join(options)}"
@@ -328,9 +340,11 @@ def validate(raw: Mapping[str, Any], base_dir: Path | None = None) -> dict[str, 
         raise ConfigError("", "the config must be a TOML table")
     out: dict[str, Any] = {}
     for section in raw:
+        if section in TOP_LEVEL:
+            continue
         if section not in SCHEMA:
-            raise ConfigError(str(section), "unknown section" + _suggest(str(section),
-                                                                         list(SCHEMA)))
+            raise ConfigError(str(section), "unknown section" + _suggest(
+                str(section), [*SCHEMA, *TOP_LEVEL]))
     for section, fields in SCHEMA.items():
         given = raw.get(section, {})
         if not isinstance(given, Mapping):
@@ -356,6 +370,10 @@ def validate(raw: Mapping[str, Any], base_dir: Path | None = None) -> dict[str, 
         out["robots"]["urdf"] = [str((base / p).resolve()) if not Path(p).is_absolute() else p
                                  for p in out["robots"]["urdf"]]
     _check_consistency(out)
+    from cdl_el.events import validate_events
+
+    out["events"] = validate_events(raw.get("events"), out["simulation"]["duration"],
+                                    out["robots"]["agents"])
     return out
 
 
@@ -460,7 +478,11 @@ def parse_override(text: str) -> tuple[str, Any]:
 
 
 def apply_override(raw: dict[str, Any], key: str, value: Any) -> None:
-    """Set dotted ``key`` (``section.name``) in a raw config dict."""
+    """Set dotted ``key`` (``section.name``, or a top-level key such as ``events``) in a raw
+    config dict."""
+    if key in TOP_LEVEL:
+        raw[key] = value
+        return
     parts = key.split(".")
     if len(parts) != 2 or not all(parts):
         raise ConfigError(key, "--set keys are 'section.key', e.g. controller.lambda")
@@ -490,8 +512,14 @@ def to_toml(cfg: Mapping[str, Any]) -> str:
     import tomli_w
 
     def strip(d: Mapping[str, Any]) -> dict[str, Any]:
-        return {k: (strip(v) if isinstance(v, Mapping) else v)
-                for k, v in d.items() if v is not None}
+        def one(v: Any) -> Any:
+            if isinstance(v, Mapping):
+                return strip(v)
+            if isinstance(v, list) and v and all(isinstance(x, Mapping) for x in v):
+                return [strip(x) for x in v]  # an array of tables ([[events]])
+            return v
+
+        return {k: one(v) for k, v in d.items() if v is not None}
 
     data = strip(cfg)
     text = tomli_w.dumps(data)

@@ -91,13 +91,28 @@ def _leader_states(leader, t: NDArray) -> NDArray:
     return leader.state(t)
 
 
+def _true_H_over_timeline(scn: Scenario, res: SimulationResult) -> NDArray:
+    """H_true (T, N, n) of every record with the plant as it was at that record: the
+    timeline is replayed epoch by epoch (the plant is left as at the last record)."""
+    starts = [0.0, *scn.event_times()]
+    H = np.empty_like(res.q)
+    for k, t0 in enumerate(starts):
+        t1 = starts[k + 1] if k + 1 < len(starts) else np.inf
+        sel = (res.t >= t0 - 1e-9) & (res.t < t1 - 1e-9)
+        if k == 0 or sel.any():
+            scn.world_at(t0)
+            H[sel] = scn.plant.true_H(res.q[sel], res.dq[sel], res.dqr[sel], res.ddqr[sel])
+    scn.world_at(float(res.t[-1]) if len(res.t) else 0.0)
+    return H
+
+
 def evaluate(scn: Scenario, res: SimulationResult, mode: str) -> Evaluation:
     """True H, tracking and learning figures for a finished (or partial) run."""
     cfg = scn.config
     leader, plant = scn.leader, scn.plant
     chi = _leader_states(leader, res.t)
     q_ref, dq_ref, ddq_ref = leader.reference(chi)
-    H_true = plant.true_H(res.q, res.dq, res.dqr, res.ddqr)
+    H_true = _true_H_over_timeline(scn, res)
     traj = {
         "t": res.t, "q": res.q, "dq": res.dq, "q_leader": q_ref, "dq_leader": dq_ref,
         "ddq_leader": ddq_ref, "tau": res.tau, "e": res.e, "r": res.r, "H_true": H_true,
@@ -130,7 +145,10 @@ def evaluate(scn: Scenario, res: SimulationResult, mode: str) -> Evaluation:
         t_orbit = res.t[win] if win.any() else res.t
         chi_o = chi[win] if win.any() else chi
         qo, dqo, ddqo = leader.reference(chi_o)
+        # The saved model against the plant as it was at the end of its learning window.
+        scn.world_at(float(t_orbit[-1]) if len(t_orbit) else 0.0)
         H_rnea = np.stack([plant.inverse_dynamics(i, qo, dqo, ddqo) for i in range(scn.N)], 1)
+        scn.world_at(float(res.t[-1]) if len(res.t) else 0.0)
         H_hat = np.stack([m.predict(qo, dqo) for m in models], 1)
         orbit = {"t": t_orbit, "H_rnea": H_rnea, "H_hat": H_hat}
 
@@ -193,6 +211,8 @@ def evaluate(scn: Scenario, res: SimulationResult, mode: str) -> Evaluation:
             "transient": transient,
             "tail_duration": tail_len,
         },
+        "events": [{**e, "t_applied": t} for e, t in zip(scn.events, scn.event_times(),
+                                                            strict=True)],
         "window": list(res.window),
         "window_samples": res.window_samples,
         "reference_velocity": cfg["controller"]["reference_velocity"],

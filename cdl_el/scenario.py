@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import copy
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -18,6 +19,7 @@ from cdl_el import config as config_mod
 from cdl_el import design
 from cdl_el.config import AUTO
 from cdl_el.errors import ConfigError
+from cdl_el.events import event_steps
 from cdl_el.graph import Graph, default_edges
 from cdl_el.leader import Leader, default_harmonics, periodic_leader
 from cdl_el.learner.gains import Gains
@@ -54,6 +56,40 @@ class Scenario:
     @property
     def N(self) -> int:
         return self.plant.N
+
+    @property
+    def events(self) -> list[dict[str, Any]]:
+        """The run's timeline (validated ``events``, in time order)."""
+        return self.config["events"]
+
+    def event_times(self) -> list[float]:
+        """When each event takes effect [s]: its step times, t = step dt."""
+        dt = self.config["simulation"]["dt"]
+        return [k * dt for k in event_steps(self.events, dt)]
+
+    def timeline(self) -> list[tuple[int, Any]]:
+        """The (step, action) pairs for :meth:`ClosedLoop.run`, with the world reset to its
+        state at t = 0 first."""
+        self.world_at(-1.0)
+        steps = event_steps(self.events, self.config["simulation"]["dt"])
+        return [(k, partial(self._apply, e)) for k, e in zip(steps, self.events, strict=True)]
+
+    def world_at(self, t: float) -> None:
+        """Put the world (the plant) in its state at time t: every event that took effect at
+        or before t applied, none after (for the evaluation of records and models)."""
+        for agent in range(self.N):
+            self.plant.set_payload(agent, 0.0)
+        for when, event in zip(self.event_times(), self.events, strict=True):
+            if when <= t + 1e-12:
+                self._apply(event)
+
+    def _apply(self, event: dict[str, Any]) -> None:
+        if event["kind"] == "payload":
+            agents = range(self.N) if event["agent"] is None else [event["agent"] - 1]
+            for agent in agents:
+                self.plant.set_payload(agent, event["mass"])
+        else:  # pragma: no cover - validate_events admits only known kinds
+            raise AssertionError(event["kind"])
 
     @property
     def n(self) -> int:
@@ -99,12 +135,22 @@ def _per_joint(key: str, value: Any, size: int) -> np.ndarray:
 MEMORY_BUDGET = 8 * 2**30
 
 
-def _check_memory(N: int, n: int, P: int, duration: float, dt: float, record_every: int) -> None:
-    """Refuse, before any work, a run whose arrays would not fit in memory."""
-    # x and its stage buffers; What, its window sum and the two copies in the result; the
-    # stored features of the four stages.
-    state = N * ((4 * n + 4 * n * n) * 6 + P * n * 4 + 4 * P) * 8
-    records = (duration / dt / record_every + 1) * N * (10 * n + 2) * 8 * 2  # + evaluation
+def _check_memory(N: int, n: int, network: LatticeRBF | TrajectoryRBF, graph: Graph,
+                  duration: float, dt: float, record_every: int) -> None:
+    """Refuse, before any work, a run whose arrays would not fit in memory: the simulator's
+    workspace (:func:`cdl_el.learner.kernels.workspace_sizes`), the result's copies of the
+    weights, and the records twice (the result, then the evaluation)."""
+    from cdl_el.learner.kernels import LEADER_ROWS, workspace_bytes, workspace_sizes
+
+    P = network.num_neurons
+    lattice = network.kind == "lattice"
+    sizes = workspace_sizes(
+        N, n, P, lattice=lattice, grid_size=network.grid.size if lattice else 2 * n,
+        pmax=1 if lattice else network.max_neurons, edges=len(graph.edges),
+        n_rec=int(round(duration / dt)) // record_every + 1, leader_rows=LEADER_ROWS)
+    state, records = workspace_bytes(sizes)
+    state += 2 * 8 * N * n * P  # W_final and W_bar of the result
+    records *= 2
     if state > MEMORY_BUDGET:
         raise ConfigError("network.nodes", f"the network has {P} neurons per agent, "
                                            f"{state / 2**30:.1f} GiB of state for {N} agents; "
@@ -379,10 +425,10 @@ def build(cfg: dict[str, Any]) -> Scenario:
     sim = cfg["simulation"]
     duration = sim["duration"]
     win = cfg["learning"]["window"]
-    window = (2.0 * duration / 3.0, duration) if win is None else (win[0], win[1])
+    window = config_mod.learning_window(win, duration)
     cfg["learning"]["window"] = list(window)
     record_every = int(round(1.0 / (sim["record_rate"] * sim["dt"])))
-    _check_memory(N, n, network.num_neurons, duration, sim["dt"], record_every)
+    _check_memory(N, n, network, graph, duration, sim["dt"], record_every)
     _check_step_size(plant, gains.K, q0, sim["dt"], _orbit_Z(leader)[:, :n], nominal,
                      1.0 / sim["record_rate"], duration)
     return Scenario(cfg, robots, plant, leader, graph, network, gains, q0, dq0, window,

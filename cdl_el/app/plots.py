@@ -46,7 +46,20 @@ def make_figures(tr: dict[str, np.ndarray], metrics: dict,
         fig = Figure(figsize=kw.pop("figsize"))
         return fig, fig.subplots(*shape, **kw)
 
+    events = metrics.get("events", [])
+
     def save(fig, name):
+        # Every time axis marks the run's events (a dotted line where each took effect).
+        if events and name != "fig6_learned_dynamics.png":
+            for ax in fig.axes:
+                lo, hi = ax.get_xlim()
+                for e in events:
+                    if lo <= e["t_applied"] <= hi:
+                        ax.axvline(e["t_applied"], color="0.35", lw=0.9, ls=":", zorder=0)
+            fig.axes[0].text(0.995, 0.99, "dotted: " + ", ".join(
+                f"{e['kind']} t={e['t_applied']:g} s" for e in events[:4]),
+                transform=fig.axes[0].transAxes, ha="right", va="top", fontsize=7,
+                color="0.3")
         figures[name.removesuffix(".png")] = fig
 
     # Fig. 3: tracking error per agent.

@@ -19,7 +19,7 @@ import numpy as np
 from numba import njit
 from numpy.typing import NDArray
 
-from cdl_el.learner.rbf import lattice_features, trajectory_features
+from cdl_el.learner.rbf import agent_input, lattice_features, trajectory_features
 
 
 @njit(cache=True)
@@ -67,11 +67,25 @@ def control_law(
         agent_errors(i, q, dq, chihat, dchihat, lam, use_xhat2, e, r)
         for j in range(n):
             y[i, j] = dot(W[i, j], S[i], P)
-            tau[i, j] = y[i, j] - K[j] * r[i, j]
+            tau[i, j] = torque(y[i, j], K[j], r[i, j])
             dW[i, j, :] = 0.0
             if adapt:
+                g = weight_drive(Gamma[j], r[i, j])
                 for p in range(P):
-                    dW[i, j, p] = -Gamma[j] * (S[i, p] * r[i, j] + sigma[j] * W[i, j, p])
+                    dW[i, j, p] = g * S[i, p] - Gamma[j] * sigma[j] * W[i, j, p]
+
+
+@njit(cache=True, inline="always")
+def torque(y, K_j, r_ij):
+    """tau_ij = (What_i^T S(Z_i))_j - K_j r_ij [N m]: the network's feed-forward y and the
+    filtered-error feedback."""
+    return y - K_j * r_ij
+
+
+@njit(cache=True, inline="always")
+def weight_drive(Gamma_j, r_ij):
+    """-Gamma_j r_ij, the factor of S(Z_i) in What_ij' = -Gamma_j (S r_ij + sigma_j What_ij)."""
+    return -Gamma_j * r_ij
 
 
 @njit(cache=True, inline="always")
@@ -108,10 +122,7 @@ def network_features(q, dq, kind, grid, inv_eta2, centers, active, cutoff2, S):
 @njit(cache=True, inline="always")
 def agent_features(i, q, dq, kind, grid, inv_eta2, centers, active, cutoff2, S, z):
     """:func:`network_features` for agent i alone; z is a (2n,) scratch buffer."""
-    n = q.shape[1]
-    for j in range(n):
-        z[j] = q[i, j]
-        z[n + j] = dq[i, j]
+    agent_input(i, q, dq, z)
     if kind == 0:
         lattice_features(z, grid, inv_eta2, S[i])
     else:

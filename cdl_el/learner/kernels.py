@@ -19,12 +19,16 @@ from numba import carray, njit, types
 from numba.extending import intrinsic
 from numpy.typing import NDArray
 
-from cdl_el.learner.controller import agent_errors, agent_features, dot
+from cdl_el.learner.controller import agent_errors, agent_features, dot, torque, weight_drive
 from cdl_el.learner.estimator import agent_estimator, estimator_second_derivative
-from cdl_el.learner.rbf import allocate_centres, lattice_factors, lattice_product
+from cdl_el.learner.rbf import agent_input, allocate_centres, lattice_factors, lattice_product
 
 #: Steps between allocation checks of a trajectory network (10 ms at dt = 1e-3).
 ALLOCATE_EVERY = 10
+#: Steps per precomputed block of leader states, and the rows the workspace holds for them
+#: (the exact states on the half-step grid of a block).
+LEADER_BLOCK = 2048
+LEADER_ROWS = 2 * LEADER_BLOCK + 1
 
 
 # --- the workspace -------------------------------------------------------------------------
@@ -211,9 +215,7 @@ def _agent(fw, iw, stage, step, kout, i):
     agent_estimator(i, chihat, Ahat, chi0, A0, _i(iw, J_PTR), _i(iw, J_SRC),
                     _f(fw, iw, F_INW), par[P_BETA1], par[P_BETA2], kchi, kA)
     if iw[I_KIND] == 0:
-        for j in range(n):
-            z[j] = q[i, j]
-            z[n + j] = dq[i, j]
+        agent_input(i, q, dq, z)
         oS = iw[I_FOFF + F_S]
         g = _at(fw, oS + (stage * N + i) * SP, (m, nodes))
         lattice_factors(z, grid, inv_eta2, g)
@@ -240,9 +242,9 @@ def _agent(fw, iw, stage, step, kout, i):
         if adapt:
             for t in range(stage):
                 acc += rk[j, stage, 1 + t] * D[t] * G_all[t, i, j]
-            G[i, j] = -Gam[j] * r[i, j]
+            G[i, j] = weight_drive(Gam[j], r[i, j])
         y[i, j] = acc
-        tau[i, j] = acc - K[j] * r[i, j]
+        tau[i, j] = torque(acc, K[j], r[i, j])
 
 
 @njit(cache=True, fastmath={"reassoc"})
@@ -507,6 +509,35 @@ class Workspace:
     ints: dict[str, NDArray]
 
 
+def workspace_sizes(N: int, n: int, P: int, *, lattice: bool, grid_size: int, pmax: int,
+                    edges: int, n_rec: int, leader_rows: int) -> dict[str, int]:
+    """The size (float64 entries) of every float field of the workspace: the one declaration
+    of its layout, used to build it (:func:`build_workspace`) and to plan memory."""
+    m = 2 * n
+    oW = int(state_offsets(N, n)[3])
+    SP = grid_size if lattice else P  # stored features: a lattice's factors, or S itself
+    rec = n_rec * N * n
+    sizes = {
+        "x": oW + N * n * P, "k0": oW, "k1": oW, "k2": oW, "k3": oW, "xs": oW,
+        "tau": N * n, "S": 4 * N * SP, "S_full": 4 * P if lattice else 0, "G": 4 * N * n,
+        "rk": n * 24, "e": N * n, "r": N * n, "y": N * n, "dxhat": N * m,
+        "d2xhat": N * m, "z": N * (m + 4), "par": N_PAR, "K": n, "Gam": n, "A0": m * m,
+        "chi": leader_rows * m, "grid": grid_size if lattice else m,
+        "inv_eta2": m, "inv_scale2": m, "centers": N * pmax * m, "in_w": edges,
+        "W_sum": N * n * P,
+        **{f"rec_{k}": rec for k in RECORDED_SIGNALS},
+        "rec_chi_error": n_rec * N, "rec_A_error": n_rec * N,
+    }
+    assert tuple(sizes) == _FLOAT_FIELDS
+    return sizes
+
+
+def workspace_bytes(sizes: dict[str, int]) -> tuple[int, int]:
+    """(state and per-step buffers, records) [bytes] of a workspace of these sizes."""
+    records = sum(v for k, v in sizes.items() if k.startswith("rec_"))
+    return 8 * (sum(sizes.values()) - records), 8 * records
+
+
 def build_workspace(x0: NDArray, N: int, n: int, P: int, *, h: float, gains, network, graph,
                     A0: NDArray, centers: NDArray, active: NDArray, adapt: bool,
                     record_every: int, n_rec: int, window: tuple[float, float], bound: float,
@@ -527,26 +558,24 @@ def build_workspace(x0: NDArray, N: int, n: int, P: int, *, h: float, gains, net
          P_SPACING2]] = (
         h, g.beta1, g.beta2, g.lam, net.cutoff**2 if kind else 0.0,
         window[0], window[1], bound, spacing2)
-    oW = state_offsets(N, n)[3]
-    SP = grid.size if kind == 0 else P
-    rec = n_rec * N * n
-    nan = np.nan
-    floats = {
-        "x": x0, "k0": oW, "k1": oW, "k2": oW, "k3": oW, "xs": oW,
-        # Stored features per stage and agent: a lattice's factors, or S itself.
-        "tau": N * n, "S": 4 * N * SP, "S_full": 4 * P if kind == 0 else 0, "G": 4 * N * n,
+    sizes = workspace_sizes(N, n, P, lattice=kind == 0, grid_size=grid.size,
+                            pmax=centers.shape[1], edges=graph.in_weight.size, n_rec=n_rec,
+                            leader_rows=leader_rows)
+    SP = sizes["S"] // (4 * N)
+    # Fields with an initial content; every other field starts at zero, the records at NaN.
+    floats: dict = dict(sizes)
+    floats.update({
+        "x": x0, "par": par, "A0": A0, "grid": grid, "inv_eta2": net.inv_eta2,
+        "inv_scale2": inv_scale2, "centers": centers, "in_w": graph.in_weight,
         "rk": np.stack([rk4_weight_coefficients(h, leak if adapt else 0.0)
                         for leak in np.broadcast_to(g.Gamma * g.sigma, (n,))]),
-        "e": N * n, "r": N * n, "y": N * n, "dxhat": N * m,
-        "d2xhat": N * m, "z": N * (m + 4), "par": par,
         "K": np.broadcast_to(np.asarray(g.K, dtype=float), (n,)),
         "Gam": np.broadcast_to(np.asarray(g.Gamma, dtype=float), (n,)),
-        "A0": A0, "chi": leader_rows * m, "grid": grid,
-        "inv_eta2": net.inv_eta2, "inv_scale2": inv_scale2, "centers": centers,
-        "in_w": graph.in_weight, "W_sum": N * n * P,
-        **{f"rec_{k}": (rec, nan) for k in RECORDED_SIGNALS},
-        "rec_chi_error": (n_rec * N, nan), "rec_A_error": (n_rec * N, nan),
-    }
+        **{k: (v, np.nan) for k, v in sizes.items() if k.startswith("rec_")},
+    })
+    for key, value in floats.items():
+        if not np.isscalar(value) and not isinstance(value, tuple):
+            assert np.size(value) == sizes[key], (key, np.size(value), sizes[key])
     ints = {"in_ptr": graph.in_ptr, "in_src": graph.in_src, "active": active}
     fw, iw, fv, iv = pack_workspace(floats, ints)
     iw[[I_N, I_n, I_P, I_ADAPT, I_XHAT2, I_KIND, I_REC_EVERY, I_GROW, I_N_REC, I_PMAX,
@@ -555,3 +584,18 @@ def build_workspace(x0: NDArray, N: int, n: int, P: int, *, h: float, gains, net
         int(kind == 1 and net.allocate and adapt), n_rec, centers.shape[1],
         grid.shape[1], graph.in_src.size, SP)
     return Workspace(fw, iw, fv, iv)
+
+
+# An edit to any learner module (the kernel inlines controller, estimator and rbf code) must
+# take effect on the next run: drop compiled code from older sources before it is loaded.
+def _ensure_fresh_kernels() -> None:
+    import sys
+
+    from cdl_el.learner import cache
+
+    cache.ensure_fresh([sys.modules[name] for name in (
+        "cdl_el.learner.controller", "cdl_el.learner.estimator", "cdl_el.learner.rbf",
+        __name__)])
+
+
+_ensure_fresh_kernels()

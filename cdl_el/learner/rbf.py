@@ -153,6 +153,16 @@ def trajectory_features(z, centers, active, inv_eta2, cutoff2, out):
         out[p] = np.exp(-acc) if acc <= cutoff2 else 0.0
 
 
+@njit(cache=True, inline="always")
+def agent_input(i, q, dq, z):
+    """z = Z_i = (q_i, q_i') into the (2n,) buffer z: the compiled twin of
+    :func:`~cdl_el.learner.features.pack_z`."""
+    n = q.shape[1]
+    for j in range(n):
+        z[j] = q[i, j]
+        z[n + j] = dq[i, j]
+
+
 @njit(cache=True)
 def allocate_centres(q, dq, centers, active, inv_scale2, spacing2, z):
     """Add z_i = (q_i, dq_i) as a new centre of agent i when no centre of i lies within
@@ -162,9 +172,7 @@ def allocate_centres(q, dq, centers, active, inv_scale2, spacing2, z):
     N, n = q.shape
     pmax = centers.shape[1]
     for i in range(N):
-        for j in range(n):
-            z[j] = q[i, j]
-            z[n + j] = dq[i, j]
+        agent_input(i, q, dq, z)
         near = False
         for p in range(active[i] - 1, -1, -1):
             acc = 0.0

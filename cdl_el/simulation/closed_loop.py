@@ -30,15 +30,13 @@ import numpy as np
 from numpy.typing import NDArray
 from threadpoolctl import threadpool_limits
 
+from cdl_el.config import learning_window
 from cdl_el.graph import Graph
 from cdl_el.leader import Leader
 from cdl_el.learner import kernels as kn
 from cdl_el.learner.gains import Gains
 from cdl_el.learner.rbf import LatticeRBF, TrajectoryRBF
 from cdl_el.world.plant import Plant
-
-#: Steps per precomputed block of leader states.
-LEADER_BLOCK = 2048
 
 
 @dataclass
@@ -146,6 +144,7 @@ class ClosedLoop:
         progress: Callable[[float], None] | None = None,
         should_stop: Callable[[], bool] | None = None,
         monitor: Callable[[float, NDArray, NDArray], None] | None = None,
+        timeline: list[tuple[int, Callable[[], None]]] | None = None,
     ) -> SimulationResult:
         """Integrate for ``duration`` seconds; see :class:`SimulationResult`.
 
@@ -158,18 +157,21 @@ class ClosedLoop:
             progress: Called with the simulated time at every record.
             should_stop: Polled at every record; True ends the run as "interrupted".
             monitor: Called at every record with (t, q (N, n), q_ref (n,)), e.g. a live view.
+            timeline: (step, action) pairs in step order: each action (an event changing
+                the world) runs at the start of its step, before the step's first stage,
+                so it holds from t = step dt on (that step's record included).
         """
         N, n, P, m = self.N, self.n, self.P, self.m
         g, net, graph = self.gains, self.network, self.graph
         steps = int(round(duration / dt))
         if window is None:
-            window = (duration * 2.0 / 3.0, duration)
+            window = learning_window(None, duration)
         n_rec = steps // record_every + 1
         ws = kn.build_workspace(
             self.x0, N, n, P, h=dt, gains=g, network=net, graph=graph, A0=self.leader.A0,
             centers=self.centers, active=self.active, adapt=self.adapt,
             record_every=record_every, n_rec=n_rec, window=window, bound=divergence_bound,
-            leader_rows=2 * LEADER_BLOCK + 1)
+            leader_rows=kn.LEADER_ROWS)
         fw, iw, fv, iv = ws.fw, ws.iw, ws.floats, ws.ints
         kind = iw[kn.I_KIND]
         x = fv["x"]
@@ -183,6 +185,7 @@ class ClosedLoop:
         block_start, block_rows = 0, 0
         started = time.perf_counter()
         step = 0
+        pending = list(timeline or [])
         # The loop's only BLAS calls are the leader's per-block expm: one thread is plenty,
         # and OpenBLAS's idle workers would otherwise spin on a second core for the whole
         # run (a second run in parallel, e.g. a study on Dask, would lose that core).
@@ -190,9 +193,11 @@ class ClosedLoop:
             for step in range(steps + 1):
                 if 2 * (step - block_start) + 2 >= block_rows:
                     block_start = step
-                    block_rows = 2 * min(LEADER_BLOCK, steps - step + 1) + 1
+                    block_rows = 2 * min(kn.LEADER_BLOCK, steps - step + 1) + 1
                     chi[:block_rows] = self.leader.states_on_grid(step * dt, 0.5 * dt, block_rows)
                     iw[kn.I_BLOCK] = step
+                while pending and pending[0][0] <= step:
+                    pending.pop(0)[1]()
                 code = kernel(fw, iw, acc, 0, step)
                 if code != kn.STEPPED:
                     t = step * dt

@@ -76,7 +76,8 @@ class Plant:
         self.robots = list(robots)
         self.N = len(robots)
         self.n = robots[0].dof
-        self.models = [r.model for r in robots]
+        # Own copies: identical agents share one Robot, and a payload event changes one.
+        self.models = [pin.Model(r.model) for r in robots]
         self.datas = [m.createData() for m in self.models]
         per_group = max(1, MAX_MERGED_DOF // self.n)
         self.groups: list[tuple[int, int, pin.Model, pin.Data, NDArray]] = []
@@ -89,10 +90,40 @@ class Plant:
             self.groups.append((lo * self.n, hi * self.n, merged, merged.createData(),
                                 pin.neutral(merged)))
         self.merged, self.merged_data = self.groups[0][2], self.groups[0][3]
+        # Payload events change a tip link's inertia in place (in the agent's model and in
+        # its merged group), so bound ABA calls see them; the models as built are the base.
+        self._tips = [self._tip_joints(i) for i in range(self.N)]
+        self._base_inertia = [
+            (self.models[i].inertias[j].copy(), g[2].inertias[jg].copy())
+            for i, (j, (g, jg)) in enumerate(self._tips)]
+        self.payload = [0.0] * self.N
         # Continuous joints: the controller's coordinate is the angle; Pinocchio wants
         # (cos, sin). integrate(neutral, theta) maps one to the other for every joint type.
         self.continuous = any(g[2].nq != g[2].nv for g in self.groups)
         self._single = len(self.groups) == 1 and not self.continuous
+
+    def _tip_joints(self, agent: int) -> tuple[int, tuple[tuple, int]]:
+        """The agent's tip joint (the deepest movable joint, whose child is the tip link) in
+        its own model, and its group with the same joint's index in the merged model."""
+        model = self.models[agent]
+        tip = max(range(1, model.njoints), key=lambda j: (len(model.supports[j]), j))
+        for group in self.groups:
+            lo, hi = group[0] // self.n, group[1] // self.n
+            if lo <= agent < hi:
+                return tip, (group, group[2].getJointId(f"agent{agent + 1}/" +
+                                                        model.names[tip]))
+        raise AssertionError(agent)  # pragma: no cover
+
+    def set_payload(self, agent: int, mass: float) -> None:
+        """From now on agent ``agent`` (0-based) carries a point mass ``mass`` [kg] at the
+        origin of its tip link (which is its tip joint's frame), besides anything its URDF
+        already holds; 0 removes it."""
+        j, (group, jg) = self._tips[agent]
+        extra = pin.Inertia(float(mass), np.zeros(3), np.zeros((3, 3)))
+        own, merged = self._base_inertia[agent]
+        self.models[agent].inertias[j] = own + extra
+        group[2].inertias[jg] = merged + extra
+        self.payload[agent] = float(mass)
 
     def _config(self, agent: int, theta: NDArray) -> NDArray:
         return self.robots[agent].configuration(theta)
