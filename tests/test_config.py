@@ -98,3 +98,19 @@ def test_resolved_config_writes_matrices_row_by_row():
                                     [-1.0, 0.0, 0.0, 0.0], [0.0, -1.0, 0.0, 0.0]]
     assert data["graph"]["edges"][0] == [0, 1, 1.0]
     assert data["robots"]["urdf"] == [str(p) for p in cfg["robots"]["urdf"]]
+
+
+def test_build_does_not_mutate_its_input():
+    """scenario.build resolves a copy: the validated config it is given stays as it was
+    (no "auto" replaced, no defaults written into it)."""
+    import copy
+
+    from cdl_el.scenario import build
+
+    raw = config.arm_preset("ur5", 2)
+    raw["robots"]["name"] = "ur5"
+    given = config.validate(raw)
+    before = copy.deepcopy(given)
+    resolved = build(given).config
+    assert given == before
+    assert given["controller"]["K"] == "auto" and isinstance(resolved["controller"]["K"], list)
