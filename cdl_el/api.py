@@ -263,9 +263,11 @@ def execute(options: RunOptions, scenario: Scenario | None = None, *,
     sim = cfg["simulation"]
     duration = sim["duration"]
     loop = scn.closed_loop(W0=W0, adapt=(mode == "adaptive"), centers0=centers0)
+    best = mode == "adaptive" and cfg["learning"]["consolidation"] == "best"
     res = loop.run(duration, sim["dt"], scn.record_every, scn.window, sim["divergence_bound"],
                    progress=None if progress is None else (lambda t: progress(t, duration)),
-                   should_stop=should_stop, monitor=monitor, timeline=scn.timeline())
+                   should_stop=should_stop, monitor=monitor, timeline=scn.timeline(),
+                   leakage_off_at=scn.window[0] if best else None)
     if progress is not None and res.status != "completed":
         progress(duration, duration)  # the end, for a progress bar to close
     ev = evaluate(scn, res, mode)

@@ -257,6 +257,7 @@ SCHEMA: dict[str, dict[str, tuple[Checker, Any]]] = {
         "frequency": (or_literal(real(0.0, strict_lo=True), AUTO), AUTO),
         "harmonics": (int_list(1), None),
         "phase": (vector(), None),
+        "time_offset": (real(), 0.0),
     },
     "graph": {
         "edges": (edges(), None),
@@ -300,6 +301,7 @@ SCHEMA: dict[str, dict[str, tuple[Checker, Any]]] = {
     },
     "learning": {
         "window": (window(), "last_third"),
+        "consolidation": (string(("best", "mean")), "best"),
     },
     "metrics": {
         "settling_threshold": (real(0.0, strict_lo=True), 1e-3),

@@ -30,11 +30,16 @@ from numpy.typing import NDArray
 from cdl_el import config as config_mod
 from cdl_el.errors import RunDirectoryError
 from cdl_el.learner import learned
+from cdl_el.learner.consolidation import consolidate
+from cdl_el.learner.features import pack_z
 from cdl_el.npz import write_npz
 from cdl_el.scenario import Scenario
 from cdl_el.simulation.closed_loop import SimulationResult
 
 METRICS_FORMAT_VERSION = 1
+#: A joint is "loaded" when its torque RMS on the orbit exceeds this [N m]: the per-joint
+#: accuracy that matters (a wrist that needs 1e-3 N m has a large relative error of nothing).
+LOADED_JOINT_RMS = 1.0
 
 #: Arrays in trajectory.npz: (T,) times, (T, n) leader reference, (T, N, n) per agent,
 #: (T, N) estimator errors.
@@ -132,12 +137,19 @@ def evaluate(scn: Scenario, res: SimulationResult, mode: str) -> Evaluation:
     # PD has nothing learned; a frozen (reused) run re-saves the weights it ran with.
     W_used = {"adaptive": res.W_bar, "frozen": res.W_final, "pd": None}[mode]
     centers = res.extra.get("centers")
+    method = cfg["learning"]["consolidation"] if mode == "adaptive" else "frozen"
     if W_used is not None:
         for i, robot in enumerate(scn.robots):
-            models.append(learned.from_network(
+            model = learned.from_network(
                 scn.network, W_used[i], centers[i] if centers is not None else None,
                 robot=robot.name, urdf=str(robot.source), agent=i + 1,
-                window=res.window if mode == "adaptive" else (0.0, 0.0)))
+                window=res.window if mode == "adaptive" else (0.0, 0.0))
+            if mode == "adaptive" and res.W_bar is not None:
+                # The learner's own signals over the window (consolidation.py).
+                model.weights = consolidate(method, model.weights, pack_z(
+                    res.q[win, i], res.dq[win, i]), res.tau[win, i], model.centers, model.eta)
+            model.meta["consolidation"] = method
+            models.append(model)
 
     # The learned model on the leader's orbit, against Pinocchio's RNEA there.
     orbit: dict[str, NDArray] = {}
@@ -168,8 +180,10 @@ def evaluate(scn: Scenario, res: SimulationResult, mode: str) -> Evaluation:
         entry["tracking_error_rms_last_two_periods"] = (
             float(np.sqrt(np.mean(track[tail, i] ** 2))) if tail.any() else None)
         if win.any():
-            entry["online_H_relative_rms"] = relative_rms(
-                res.H_nn[win, i], H_true[win, i]).tolist()
+            online, truth = res.H_nn[win, i], H_true[win, i]
+            entry["online_H_relative_rms"] = relative_rms(online, truth).tolist()
+            entry["online_H_vector_relative_rms"] = float(
+                np.sqrt(np.sum((online - truth) ** 2) / np.sum(truth**2)))
         if orbit:
             Hh, Ht = orbit["H_hat"][:, i], orbit["H_rnea"][:, i]
             entry["learned_H_relative_rms"] = relative_rms(Hh, Ht).tolist()
@@ -177,6 +191,9 @@ def evaluate(scn: Scenario, res: SimulationResult, mode: str) -> Evaluation:
             entry["learned_H_vector_relative_rms"] = float(
                 np.sqrt(np.sum((Hh - Ht) ** 2) / np.sum(Ht**2)))
             entry["torque_rms"] = np.sqrt(np.mean(Ht**2, axis=0)).tolist()
+            loaded = [r for r, rms in zip(entry["learned_H_relative_rms"], entry["torque_rms"],
+                                          strict=True) if rms > LOADED_JOINT_RMS]
+            entry["learned_H_worst_loaded_joint"] = max(loaded) if loaded else None
         agents.append(entry)
 
     def worst(key: str) -> float | None:
@@ -213,6 +230,7 @@ def evaluate(scn: Scenario, res: SimulationResult, mode: str) -> Evaluation:
         },
         "events": [{**e, "t_applied": t} for e, t in zip(scn.events, scn.event_times(),
                                                             strict=True)],
+        "consolidation": method,
         "window": list(res.window),
         "window_samples": res.window_samples,
         "reference_velocity": cfg["controller"]["reference_velocity"],

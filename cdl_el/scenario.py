@@ -269,7 +269,7 @@ def _leader(cfg: dict[str, Any], robot: Robot, ready: tuple[float, ...] | None,
         if len(lc["chi0"]) != 2 * n:
             raise ConfigError("leader.chi0", f"must have 2n = {2 * n} entries, got "
                                              f"{len(lc['chi0'])}")
-        return Leader(A0, lc["chi0"])
+        return _shifted(Leader(A0, lc["chi0"]), lc["time_offset"])
     nominal = (robot.nominal(ready) if lc["nominal"] == "ready"
                else _per_joint("leader.nominal", lc["nominal"], n))
     auto_amplitude = lc["amplitude"] == AUTO
@@ -298,7 +298,13 @@ def _leader(cfg: dict[str, Any], robot: Robot, ready: tuple[float, ...] | None,
     A0, chi0 = periodic_leader(nominal, amplitude, lc["frequency"], harmonics, phase)
     lc["nominal"], lc["amplitude"] = nominal.tolist(), amplitude.tolist()
     lc["harmonics"] = [int(h) for h in harmonics]
-    return Leader(A0, chi0)
+    return _shifted(Leader(A0, chi0), lc["time_offset"])
+
+
+def _shifted(leader: Leader, t0: float) -> Leader:
+    """The same leader started t0 seconds into its motion: chi0(0) <- expm(A0 t0) chi0(0)
+    (the same orbit from another phase, e.g. to reuse a learned model after a restart)."""
+    return leader if t0 == 0 else Leader(leader.A0, leader.state(t0))
 
 
 def _orbit(leader: Leader, samples: int = 720) -> tuple[NDArray, NDArray, NDArray]:

@@ -227,14 +227,20 @@ def _fmt(v: Any, spec: str = ".4f") -> str:
 
 
 def summary_table(metrics: dict[str, Any]) -> str:
-    """Per-agent table: estimator settling, tracking after the transient, learned-H accuracy."""
+    """Per-agent table: estimator settling, tracking after the transient, and the learned
+    dynamics against the true H: online (What(t)^T S over the window) and saved (the
+    consolidated model on the leader's orbit) as vectors over the joints, the worst loaded
+    joint, then every joint."""
     s = metrics["summary"]
     lines = [
         f"{metrics['scenario']}  mode={metrics['mode']}  status={metrics['status']}  "
         f"simulated {metrics['simulated_time']:.1f} s in {metrics['wall_time_s']:.1f} s "
-        f"({metrics['us_per_step']:.1f} us/step)",
+        f"({metrics['us_per_step']:.1f} us/step)"
+        + (f"  consolidation={metrics['consolidation']}" if metrics.get("consolidation")
+           else ""),
         f"{'agent':>5}  {'est. settle [s]':>15}  {'max |e| t>=' + format(s['transient'], 'g'):>14}s"
-        f"  {'rms |e| last 2T':>15}  learned H rel. RMS per joint (on the leader orbit)",
+        f"  {'rms |e| last 2T':>15}  {'H online':>8}  {'H saved':>8}  {'loaded':>7}  "
+        "saved per joint (vs RNEA on the leader orbit)",
     ]
     locked = {tuple(a.get("locked_joints", {}).items()) for a in metrics["agents"]}
     for group in sorted(locked):
@@ -242,6 +248,10 @@ def summary_table(metrics: dict[str, Any]) -> str:
             shown = ", ".join(f"{k}={v:g}" for k, v in group[:8])
             more = f" and {len(group) - 8} more" if len(group) > 8 else ""
             lines.insert(1, f"locked joints: {shown}{more}")
+
+    def pct(v: Any) -> str:
+        return "-" if v is None else f"{100 * v:.2f}%"
+
     for a in metrics["agents"]:
         h = a.get("learned_H_relative_rms")
         hs = "  ".join(f"{100 * x:5.2f}%" for x in h) if h else "-"
@@ -250,7 +260,10 @@ def summary_table(metrics: dict[str, Any]) -> str:
         lines.append(
             f"{a['agent']:>5}  {_fmt(a['estimator_settling_time'], '.2f'):>15}  "
             f"{_fmt(a['tracking_error_max_after_transient']):>16}  "
-            f"{_fmt(a['tracking_error_rms_last_two_periods'], '.2e'):>15}  {hs}")
+            f"{_fmt(a['tracking_error_rms_last_two_periods'], '.2e'):>15}  "
+            f"{pct(a.get('online_H_vector_relative_rms')):>8}  "
+            f"{pct(a.get('learned_H_vector_relative_rms')):>8}  "
+            f"{pct(a.get('learned_H_worst_loaded_joint')):>7}  {hs}")
     return "\n".join(lines)
 
 

@@ -29,6 +29,12 @@ def write_figures(folder: Path, ev: Evaluation) -> list[Path]:
     return paths
 
 
+def _grid(n: int) -> tuple[int, int]:
+    """Rows and columns of one panel per joint: at most 3 columns (n = 7: 3 x 3)."""
+    cols = min(n, 3)
+    return -(-n // cols), cols
+
+
 def make_figures(tr: dict[str, np.ndarray], metrics: dict,
                  orbit: dict[str, np.ndarray] | None = None) -> dict[str, Figure]:
     """The figures of a run, by name: ``fig3_tracking_error``, ``fig4_joint_tracking``,
@@ -98,36 +104,42 @@ def make_figures(tr: dict[str, np.ndarray], metrics: dict,
     fig.tight_layout()
     save(fig, "fig4_joint_tracking.png")
 
-    # Fig. 5: NN weight convergence (norm of each joint's weight vector).
-    fig, axes = subplots(1, n, figsize=(5.5 * n, 4), squeeze=False)
+    # Fig. 5: NN weight convergence (norm of each joint's weight vector), one panel per
+    # joint on a grid (readable at 7 joints).
+    rows, cols = _grid(n)
+    fig, axes = subplots(rows, cols, figsize=(4.6 * cols, 3.2 * rows), squeeze=False)
     for j in range(n):
-        ax = axes[0, j]
+        ax = axes.flat[j]
         for i in range(N):
             ax.plot(t, tr["W_norm"][:, i, j], color=colors[i], lw=1, label=f"agent {i + 1}")
-        ax.set(xlabel="time [s]", ylabel=rf"$\|\hat W_{{i{j + 1}}}\|$",
+        ax.set(xlabel="time [s]", ylabel=rf"$\|\hat W_{{i{j + 1}}}\|$ [N m]",
                title=f"NN weights, joint {j + 1}")
         ax.grid(alpha=0.3)
-    axes[0, 0].legend(fontsize=8)
+    for ax in list(axes.flat)[n:]:
+        ax.set_visible(False)
+    axes.flat[0].legend(fontsize=8)
     fig.tight_layout()
     save(fig, "fig5_weight_convergence.png")
 
-    # Fig. 6: learned Hhat (saved Wbar, on the leader's orbit) vs the true H (RNEA).
+    # Fig. 6: the saved model (Wbar^T S on the leader's orbit) against the true H (RNEA), one
+    # panel per joint on a grid, every agent in its colour (true solid, saved dashed).
     if orbit:
         to, Hh, Ht = orbit["t"], orbit["H_hat"], orbit["H_rnea"]
         last = to >= to[-1] - metrics["summary"]["tail_duration"]
-        fig, axes = subplots(N, n, figsize=(5.5 * n, 1.9 * N + 0.6), sharex=True,
-                                 squeeze=False)
-        for i in range(N):
-            for j in range(n):
-                ax = axes[i, j]
-                ax.plot(to[last], Ht[last, i, j], color="k", lw=1.5, label="true H (RNEA)")
-                ax.plot(to[last], Hh[last, i, j], color=colors[i], lw=1.1, ls="--",
-                        label=r"learned $\bar W^T S$")
-                ax.set_ylabel(f"agent {i + 1}\nH{j + 1} [N m]", fontsize=8)
-                ax.grid(alpha=0.3)
-        axes[0, 0].legend(fontsize=7)
+        fig, axes = subplots(rows, cols, figsize=(4.6 * cols, 3.2 * rows + 0.4),
+                             squeeze=False)
         for j in range(n):
-            axes[-1, j].set_xlabel("time [s]")
+            ax = axes.flat[j]
+            for i in range(N):
+                ax.plot(to[last], Ht[last, i, j], color=colors[i], lw=1.4,
+                        label=f"agent {i + 1} true H (RNEA)" if j == 0 else None)
+                ax.plot(to[last], Hh[last, i, j], color="k" if N == 1 else colors[i], lw=1.0,
+                        ls="--", label=r"saved $\bar W^T S$" if j == 0 and i == 0 else None)
+            ax.set(xlabel="time [s]", ylabel=f"H{j + 1} [N m]", title=f"joint {j + 1}")
+            ax.grid(alpha=0.3)
+        for ax in list(axes.flat)[n:]:
+            ax.set_visible(False)
+        axes.flat[0].legend(fontsize=7)
         fig.suptitle("Learned dynamics on the leader's orbit (last two periods)")
         fig.tight_layout()
         save(fig, "fig6_learned_dynamics.png")

@@ -281,6 +281,14 @@ def _advance_weights(fw, iw):
                 w[p] = a * w[p] + (g0 * s0[p] + g1 * s1[p]) + (g2 * s2[p] + g3 * s3[p])
 
 
+def weight_tables(h: float, Gamma: NDArray, sigma: NDArray, adapt: bool, n: int) -> NDArray:
+    """The (n, 4, 6) RK4 weight tables of the workspace: joint j's weights leak at
+    Gamma_j sigma_j (none when they do not adapt)."""
+    leaks = np.broadcast_to(np.asarray(Gamma, dtype=float) * np.asarray(sigma, dtype=float),
+                            (n,))
+    return np.stack([rk4_weight_coefficients(h, leak if adapt else 0.0) for leak in leaks])
+
+
 def rk4_weight_coefficients(h: float, lam: float) -> NDArray:
     """Classical RK4 applied to W' = F(t) - lam W, written in terms of W and the F_t.
 
@@ -567,8 +575,7 @@ def build_workspace(x0: NDArray, N: int, n: int, P: int, *, h: float, gains, net
     floats.update({
         "x": x0, "par": par, "A0": A0, "grid": grid, "inv_eta2": net.inv_eta2,
         "inv_scale2": inv_scale2, "centers": centers, "in_w": graph.in_weight,
-        "rk": np.stack([rk4_weight_coefficients(h, leak if adapt else 0.0)
-                        for leak in np.broadcast_to(g.Gamma * g.sigma, (n,))]),
+        "rk": weight_tables(h, g.Gamma, g.sigma, adapt, n),
         "K": np.broadcast_to(np.asarray(g.K, dtype=float), (n,)),
         "Gam": np.broadcast_to(np.asarray(g.Gamma, dtype=float), (n,)),
         **{k: (v, np.nan) for k, v in sizes.items() if k.startswith("rec_")},

@@ -145,6 +145,7 @@ class ClosedLoop:
         should_stop: Callable[[], bool] | None = None,
         monitor: Callable[[float, NDArray, NDArray], None] | None = None,
         timeline: list[tuple[int, Callable[[], None]]] | None = None,
+        leakage_off_at: float | None = None,
     ) -> SimulationResult:
         """Integrate for ``duration`` seconds; see :class:`SimulationResult`.
 
@@ -160,6 +161,9 @@ class ClosedLoop:
             timeline: (step, action) pairs in step order: each action (an event changing
                 the world) runs at the start of its step, before the step's first stage,
                 so it holds from t = step dt on (that step's record included).
+            leakage_off_at: From this time on [s] the weights no longer leak (sigma = 0):
+                the learning window of the "best" consolidation (:mod:`cdl_el.learner.
+                consolidation`), where the leakage's ridge bias would remain in the model.
         """
         N, n, P, m = self.N, self.n, self.P, self.m
         g, net, graph = self.gains, self.network, self.graph
@@ -186,6 +190,13 @@ class ClosedLoop:
         started = time.perf_counter()
         step = 0
         pending = list(timeline or [])
+        if leakage_off_at is not None:
+            def leakage_off() -> None:
+                fv["rk"][:] = kn.weight_tables(dt, g.Gamma, 0.0 * g.sigma, self.adapt,
+                                               n).ravel()
+
+            off = int(np.ceil(leakage_off_at / dt - 1e-9))
+            pending = sorted([*pending, (off, leakage_off)], key=lambda e: e[0])
         # The loop's only BLAS calls are the leader's per-block expm: one thread is plenty,
         # and OpenBLAS's idle workers would otherwise spin on a second core for the whole
         # run (a second run in parallel, e.g. a study on Dask, would lose that core).
