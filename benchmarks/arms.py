@@ -37,6 +37,8 @@ ARMS = ("ur3", "ur5", "ur10", "ur5_gripper", "panda", "z1", "xarm7", "so100", "s
 #: neurons per agent, wall time [s].
 BARS = {"tracking": 0.05, "vector": 0.03, "loaded": 0.05, "loaded_rms": 1.0,
         "neurons": 1000, "wall": 90.0}
+#: The saved model's bars of the consolidation issue ("best", the default): vector, loaded.
+BEST_BARS = {"vector": 0.01, "loaded": 0.02}
 
 
 def saved_model(path: Path, q: np.ndarray, dq: np.ndarray) -> np.ndarray:

@@ -44,6 +44,15 @@ def paper_run(tmp_path_factory) -> dict:
 
 
 @pytest.fixture(scope="session")
+def paper_best_run(tmp_path_factory) -> dict:
+    """The paper's 300 s scenario with learning.consolidation = "best"."""
+    out = tmp_path_factory.mktemp("paper_best") / "run"
+    assert run_cli(["--set", 'learning.consolidation="best"', "--out", str(out),
+                    "--no-figures"]) == 0
+    return load_run(out)
+
+
+@pytest.fixture(scope="session")
 def reuse_run(tmp_path_factory, paper_run) -> dict:
     """100 s with the paper run's learned models, weights frozen."""
     out = tmp_path_factory.mktemp("reuse") / "run"

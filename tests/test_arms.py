@@ -18,15 +18,16 @@ from cdl_el.app.cli import main
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "benchmarks"))
-from arms import ARMS, BARS, check_run  # noqa: E402
+from arms import ARMS, BARS, BEST_BARS, check_run  # noqa: E402
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ARMS)
 def test_arm_out_of_the_box(name, tmp_path):
     """Exit 0; over the last third the worst tracking error <= 0.05 rad; every agent's saved
-    model within 3 % (vector) and 5 % (every joint with torque RMS > 1 N m) of RNEA on the
-    recorded leader reference; at most 1000 neurons per agent; the run is named after the
+    model (the default "best" consolidation) within 1 % as a vector and 2 % on every joint
+    with torque RMS > 1 N m of RNEA on the recorded leader reference (tighter than the
+    any-arm bars of 3 % / 5 %); at most 1000 neurons per agent; the run is named after the
     arm."""
     out = tmp_path / "run"
     code = main(["--robot", name, "--agents", "2", "--duration", "120", "--out", str(out),
@@ -35,7 +36,7 @@ def test_arm_out_of_the_box(name, tmp_path):
     row = check_run(out)
     assert row["status"] == "completed"
     assert row["tracking_last_third"] <= BARS["tracking"]
-    assert row["vector_max"] <= BARS["vector"], row["agents"]
-    assert row["loaded_max"] is None or row["loaded_max"] <= BARS["loaded"], row["agents"]
+    assert row["vector_max"] <= BEST_BARS["vector"], row["agents"]
+    assert row["loaded_max"] is None or row["loaded_max"] <= BEST_BARS["loaded"], row["agents"]
     assert row["neurons_max"] <= BARS["neurons"]
     assert f'name = "{name}"' in (out / "config.toml").read_text()

@@ -10,7 +10,7 @@ import json
 
 import numpy as np
 import pinocchio as pin
-from conftest import saved_model_torque
+from conftest import load_run, run_cli, saved_model_torque
 
 from cdl_el.config import tomllib
 
@@ -39,11 +39,11 @@ def test_worst_tracking_error_after_50s(paper_run):
     assert err[tr["t"] >= 50.0].max() <= 0.025
 
 
-def test_learned_models_match_rnea_on_the_leader_orbit(paper_run):
-    """Each learned/agent_<i>.npz, evaluated by its documented formula on the leader orbit,
-    matches Pinocchio's rnea(q, q', q'') to <= 3 % relative RMS per joint."""
-    run_dir = paper_run["dir"]
+def saved_model_error(run_dir) -> np.ndarray:
+    """(N, n) relative RMS per joint of each saved learned/agent_<i>.npz, by its documented
+    formula, against Pinocchio's rnea on the paper's leader orbit q_ref = 0.8 (sin t, cos t)."""
     cfg = tomllib.loads((run_dir / "config.toml").read_text())
+    out = []
     t = np.linspace(0, 2 * np.pi, 629)
     q = np.c_[0.8 * np.sin(t), 0.8 * np.cos(t)]
     dq = np.c_[0.8 * np.cos(t), -0.8 * np.sin(t)]
@@ -53,8 +53,38 @@ def test_learned_models_match_rnea_on_the_leader_orbit(paper_run):
         model = pin.buildModelFromUrdf(urdf)
         data = model.createData()
         H = np.array([pin.rnea(model, data, q[k], dq[k], ddq[k]) for k in range(len(t))])
-        rel = np.sqrt(((H_hat - H) ** 2).sum(0) / (H**2).sum(0))
-        assert np.all(rel <= 0.03), (i, rel)
+        out.append(np.sqrt(((H_hat - H) ** 2).sum(0) / (H**2).sum(0)))
+    return np.array(out)
+
+
+def test_learned_models_match_rnea_on_the_leader_orbit(paper_run):
+    """Each learned/agent_<i>.npz (the paper's consolidation, the mean of What), evaluated
+    by its documented formula on the leader orbit, matches Pinocchio's rnea(q, q', q'') to
+    <= 3 % relative RMS per joint."""
+    rel = saved_model_error(paper_run["dir"])
+    assert np.all(rel <= 0.03), rel
+    assert json.loads((paper_run["dir"] / "metrics.json").read_text())[
+        "consolidation"] == "mean"
+
+
+def test_best_consolidation_is_within_half_a_percent(paper_best_run):
+    """With learning.consolidation = "best" (no leakage in the window, the agent's own
+    torque fitted), every saved model is within 0.5 % relative RMS per joint of rnea."""
+    rel = saved_model_error(paper_best_run["dir"])
+    assert np.all(rel <= 0.005), rel
+
+
+def test_reuse_after_a_restart_tracks_like_live_learning(paper_best_run, tmp_path):
+    """The saved models, reused with frozen weights after a restart from another phase of
+    the orbit (leader.time_offset = 2 s), track within 1.2x of the live-learning run's
+    RMS error over its last two periods."""
+    out = tmp_path / "restart"
+    assert run_cli(["--reuse", str(paper_best_run["dir"]), "--duration", "100", "--set",
+                    "leader.time_offset=2.0", "--out", str(out)]) == 0
+    reused = load_run(out)
+    assert reused["metrics"]["mode"] == "frozen"
+    assert np.all(tail_rms(reused) <= 1.2 * tail_rms(paper_best_run)), (
+        tail_rms(reused), tail_rms(paper_best_run))
 
 
 def test_metrics_report_the_same_learning_accuracy(paper_run):
