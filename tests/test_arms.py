@@ -40,3 +40,21 @@ def test_arm_out_of_the_box(name, tmp_path):
     assert row["loaded_max"] is None or row["loaded_max"] <= BEST_BARS["loaded"], row["agents"]
     assert row["neurons_max"] <= BARS["neurons"]
     assert f'name = "{name}"' in (out / "config.toml").read_text()
+
+
+@pytest.mark.slow
+def test_own_three_link_arm_out_of_the_box(tmp_path):
+    """A 3-DOF planar arm generated here (not from any package) through --urdf with no other
+    option: the same bars, saved models within 1 % / 2 %."""
+    from cdl_el.world.planar_arm import planar_chain_urdf
+
+    urdf = tmp_path / "three_link.urdf"
+    urdf.write_text(planar_chain_urdf([(2.0, 0.4, 0.03), (1.2, 0.35, 0.015),
+                                       (0.6, 0.25, 0.005)], "three_link"))
+    out = tmp_path / "run"
+    assert main(["--urdf", str(urdf), "--agents", "2", "--duration", "120", "--out", str(out),
+                 "--quiet", "--no-figures"]) == 0
+    row = check_run(out)
+    assert row["dof"] == 3 and row["tracking_last_third"] <= BARS["tracking"]
+    assert row["vector_max"] <= BEST_BARS["vector"], row["agents"]
+    assert row["loaded_max"] is None or row["loaded_max"] <= BEST_BARS["loaded"], row["agents"]
