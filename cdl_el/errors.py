@@ -27,7 +27,9 @@ class ConfigError(CdlError):
     def __init__(self, key: str, message: str) -> None:
         self.key = key
         self.detail = message
-        super().__init__(f"config key '{key}': {message}" if key else message)
+        # A command-line option is an option, not a config key.
+        what = "option" if key.startswith("--") else "config key"
+        super().__init__(f"{what} '{key}': {message}" if key else message)
 
 
 class RobotError(CdlError):

@@ -174,3 +174,35 @@ def test_unwritable_output_is_one_line(tmp_path, capsys):
                  "--no-figures"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("cdl-el: error:") and "/proc" in err[0]
+
+
+def test_reuse_alone_reruns_that_runs_scenario(tmp_path):
+    """`cdl-el --reuse RUN --duration 50` on a UR5 run needs no other option: the run's own
+    scenario comes back, frozen; a folder that is not a run is a one-line error."""
+    first = tmp_path / "ur5"
+    assert main(["--robot", "ur5", "--agents", "2", "--duration", "60", "--out", str(first),
+                 "--quiet", "--no-figures"]) == 0
+    again = tmp_path / "again"
+    assert main(["--reuse", str(first), "--duration", "50", "--out", str(again), "--quiet",
+                 "--no-figures"]) == 0
+    metrics = json.loads((again / "metrics.json").read_text())
+    assert metrics["scenario"] == "ur5" and metrics["mode"] == "frozen"
+    (tmp_path / "empty").mkdir()
+    proc = subprocess.run([sys.executable, "-m", "cdl_el", "--reuse", str(tmp_path / "empty"),
+                           "--quiet"], capture_output=True, text=True, cwd=tmp_path)
+    assert proc.returncode == 2
+    assert "not a run directory (no metrics.json" in proc.stderr.strip()
+
+
+def test_help_lists_exit_codes_scenarios_and_defaults(capsys):
+    """--help ends with the verbs, the bundled scenarios and the exit codes; `cdl-el configs`
+    lists the bundled scenarios; options are called options in messages."""
+    with pytest.raises(SystemExit):
+        main(["--help"])
+    text = capsys.readouterr().out
+    assert "exit codes:" in text and "4    the run completed but does not track" in text
+    assert "bundled scenarios: panda_5agents, paper_2dof, ur5_5agents" in text
+    assert main(["configs"]) == 0
+    assert "paper_2dof" in capsys.readouterr().out
+    assert main(["--robot", "ur5", "--agents", "0", "--quiet"]) == 2
+    assert "option '--agents': must be >= 1" in capsys.readouterr().err

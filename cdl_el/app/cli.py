@@ -21,21 +21,35 @@ from cdl_el import __version__
 from cdl_el.api import RunOptions
 from cdl_el.errors import CdlError, ConfigError
 
-VERBS = ("run", "robots", "play")
+VERBS = ("run", "robots", "configs", "play")
+
+EXIT_CODES = """exit codes:
+  0    the run completed (and tracks, when it is long enough to judge)
+  2    bad input (config, robots, graph, leader, reuse, an existing --out): one line
+  3    the simulation diverged (what was computed is kept)
+  4    the run completed but does not track (metrics.tolerance after metrics.transient)
+  130  interrupted (a consistent partial run is kept)"""
 
 EXIT_OK, EXIT_INPUT, EXIT_DIVERGED, EXIT_NOT_CONVERGED, EXIT_INTERRUPTED = 0, 2, 3, 4, 130
 
 
 def _run_parser() -> argparse.ArgumentParser:
+    from cdl_el.config import bundled_scenarios
+
     p = argparse.ArgumentParser(
         prog="cdl-el",
         description="Composite distributed learning and synchronization of robot-arm networks.",
-        epilog="Verbs: run (default), robots (list the example-robot-data arms), play RUN_DIR "
-               "(meshcat playback; 'cdl-el play --help').",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="verbs:\n  run (default)   run a scenario\n  robots          the example-robot-"
+               "data arms that load\n  configs         the bundled scenarios\n  play RUN_DIR"
+               "    browser playback ('cdl-el play --help')\n\nbundled scenarios: "
+               + ", ".join(bundled_scenarios()) + "\n\n" + EXIT_CODES,
     )
     p.add_argument("config", nargs="?", default=None,
                    help="scenario TOML file or bundled scenario name (default: paper_2dof)")
-    p.add_argument("--duration", type=float, metavar="SECONDS", help="simulated time [s]")
+    p.add_argument("--duration", type=float, metavar="SECONDS",
+                   help="simulated time [s] (default: the config's simulation.duration; 300 for "
+                        "the paper)")
     p.add_argument("--out", type=Path, metavar="DIR",
                    help="run directory (default: runs/<scenario>-<timestamp>)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
@@ -49,17 +63,22 @@ def _run_parser() -> argparse.ArgumentParser:
                    help="only the joints between these two links are the arm; every other "
                         "movable joint is locked (one arm of a bigger robot)")
     p.add_argument("--heterogeneity", type=float, metavar="F",
-                   help="scale each agent's link masses/inertias by factors in [1-F, 1+F]")
-    p.add_argument("--seed", type=int, metavar="S", help="seed for the heterogeneity draw")
+                   help="scale each agent's link masses/inertias by factors in [1-F, 1+F] "
+                        "(default: the config's, 0)")
+    p.add_argument("--seed", type=int, metavar="S",
+                   help="seed of every random draw (default: the config's simulation.seed, 0)")
     p.add_argument("--reuse", type=Path, metavar="RUN_DIR",
-                   help="load that run's learned models, freeze the weights (no adaptation)")
+                   help="rerun that run's scenario with its learned models, weights frozen "
+                        "(other options still override)")
     p.add_argument("--controller", choices=("adaptive", "pd"), default=None,
-                   help="'pd': the PD-only baseline (What = 0, no adaptation)")
+                   help="'pd': the PD-only baseline (What = 0, no adaptation); default: "
+                        "adaptive")
     p.add_argument("--no-figures", action="store_true", help="skip writing figures/")
     p.add_argument("--view", action="store_true",
                    help="stream the simulation live into a meshcat viewer (prints its URL)")
     p.add_argument("--quiet", action="store_true", help="no progress bar and no summary")
-    p.add_argument("--debug", action="store_true", help="show tracebacks")
+    p.add_argument("--debug", action="store_true",
+                   help="show the traceback of an error instead of the one-line message")
     p.add_argument("--version", action="version", version=f"cdl-el {__version__}")
     return p
 
@@ -161,7 +180,7 @@ def _live_view(scn):
     try:
         import meshcat  # noqa: F401
     except ImportError:
-        raise CdlError("--view needs meshcat; pip install 'cdl-el[viz]'") from None
+        raise CdlError("--view needs meshcat; pip install meshcat") from None
     from cdl_el.app.playback import MeshcatServer, SceneBuilder, live_recording
 
     server = MeshcatServer()
@@ -190,25 +209,31 @@ def _agents_list(text: str | None) -> list[int] | None:
 def play_command(argv: list[str]) -> int:
     """``cdl-el play RUN_DIR``: meshcat playback of a run, live or as one HTML file."""
     p = argparse.ArgumentParser(prog="cdl-el play",
-                                description="Play a run back in the browser (meshcat).")
+                                description="Play a run back in the browser (meshcat).",
+                                formatter_class=argparse.RawDescriptionHelpFormatter,
+                                epilog="exit codes:\n  0    played or written\n  2    bad "
+                                       "input (not a run directory, a busy --port, ...)")
     p.add_argument("run_dir", type=Path, help="a cdl-el run directory")
     p.add_argument("--agents", help="comma-separated subset, e.g. 1,3 (default: all)")
-    p.add_argument("--speed", type=float, default=1.0, help="playback speed factor")
-    p.add_argument("--start", type=float, help="window start [s]")
-    p.add_argument("--end", type=float, help="window end [s]")
-    p.add_argument("--fps", type=float, default=20.0, help="animation frames per second")
+    p.add_argument("--speed", type=float, default=1.0,
+                   help="playback speed factor (default: 1)")
+    p.add_argument("--start", type=float, help="window start [s] (default: the run's start)")
+    p.add_argument("--end", type=float, help="window end [s] (default: the run's end)")
+    p.add_argument("--fps", type=float, default=20.0,
+                   help="animation frames per second (default: 20)")
     p.add_argument("--html", type=Path, metavar="FILE",
-                   help="write a self-contained HTML file and exit")
+                   help="write a self-contained HTML file and exit (default: serve live)")
     p.add_argument("--port", type=int, help="web port of the live server (default: 7000 or "
                                             "the next free one)")
-    p.add_argument("--debug", action="store_true")
+    p.add_argument("--debug", action="store_true",
+                   help="show the traceback of an error instead of the one-line message")
     args = p.parse_args(argv)
     if not args.fps > 0 or not args.speed > 0:
         raise ConfigError("--fps", "--fps and --speed must be > 0")
     try:
         import meshcat  # noqa: F401
     except ImportError:
-        raise CdlError("cdl-el play needs meshcat; pip install 'cdl-el[viz]'") from None
+        raise CdlError("cdl-el play needs meshcat; pip install meshcat") from None
     from cdl_el.app.playback import export_html, serve
 
     agents = _agents_list(args.agents)
@@ -267,6 +292,24 @@ def summary_table(metrics: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def configs_command(argv: list[str]) -> int:
+    """``cdl-el configs``: the bundled scenarios and what they are."""
+    p = argparse.ArgumentParser(prog="cdl-el configs",
+                                description="List the scenarios bundled with cdl-el.")
+    p.parse_args(argv)
+    from cdl_el import config as config_mod
+
+    rows = []
+    for name in config_mod.bundled_scenarios():
+        raw = config_mod.read_raw(config_mod.bundled_config_path(name))
+        rows.append((name, raw.get("scenario", {}).get("description", "")))
+    width = max(len(r[0]) for r in rows)
+    for name, description in rows:
+        print(f"{name:<{width}}  {description}")
+    print("run one with: cdl-el NAME  (or cdl-el configs/NAME.toml to start from a copy)")
+    return EXIT_OK
+
+
 def robots_command(argv: list[str]) -> int:
     """``cdl-el robots``: the example-robot-data arms that load, with their DOF."""
     p = argparse.ArgumentParser(prog="cdl-el robots",
@@ -301,6 +344,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return run(args)
         if verb == "robots":
             return robots_command(argv)
+        if verb == "configs":
+            return configs_command(argv)
         if verb == "play":
             return play_command(argv)
         raise AssertionError(verb)  # pragma: no cover

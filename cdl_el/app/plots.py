@@ -24,7 +24,7 @@ def write_figures(folder: Path, ev: Evaluation) -> list[Path]:
     paths = []
     for name, fig in make_figures(ev.trajectory, ev.metrics, ev.orbit).items():
         path = folder / f"{name}.png"
-        fig.savefig(path, dpi=110)
+        fig.savefig(path, dpi=DPI)
         paths.append(path)
     return paths
 
@@ -35,11 +35,40 @@ def _grid(n: int) -> tuple[int, int]:
     return -(-n // cols), cols
 
 
+#: Saved resolution [dots per inch]; every text is at least MIN_FONT points, i.e.
+#: MIN_FONT * DPI / 72 >= 10 px at 100 % zoom.
+DPI = 110
+MIN_FONT = 7.5
+#: Points per line at most: a screen shows no more (the rest costs time, not detail).
+MAX_POINTS = 4000
+#: Line styles cycled over the agents with the colours, so identical agents stay visible.
+LINESTYLES = ("-", "--", "-.", ":")
+
+
+def _decimated(t: np.ndarray) -> slice:
+    return slice(None, None, max(1, -(-len(t) // MAX_POINTS)))
+
+
+def _log_limits(ax, values: np.ndarray, decades: float) -> None:
+    """Clip a log axis to the data's meaningful range: from its largest value down
+    ``decades`` decades (not to the exact zeros of t = 0 or round-off)."""
+    v = np.asarray(values, dtype=float)
+    v = v[np.isfinite(v) & (v > 0)]
+    if v.size:
+        top = float(v.max())
+        ax.set_ylim(max(float(v.min()), top * 10.0 ** -decades), top * 2.0)
+
+
 def make_figures(tr: dict[str, np.ndarray], metrics: dict,
                  orbit: dict[str, np.ndarray] | None = None) -> dict[str, Figure]:
     """The figures of a run, by name: ``fig3_tracking_error``, ``fig4_joint_tracking``,
     ``fig5_weight_convergence``, ``fig6_learned_dynamics`` (with ``orbit``: the saved model
-    and RNEA on the leader's orbit) and ``estimator_errors``."""
+    and RNEA on the leader's orbit) and ``estimator_errors``.
+
+    The whole run is shown, with the transient (``metrics.transient``) shaded and the run's
+    events dotted; panels per joint on a grid of at most three columns (about 1500 px wide at
+    7 joints); legends outside the data; agents in colour and line style; units on every
+    axis."""
     from matplotlib import colormaps
     from matplotlib.figure import Figure
 
@@ -47,117 +76,128 @@ def make_figures(tr: dict[str, np.ndarray], metrics: dict,
     N, n = tr["q"].shape[1], tr["q"].shape[2]
     colors = colormaps["tab10"](np.arange(N) % 10)
     figures: dict[str, Figure] = {}
-
-    def subplots(*shape, **kw):
-        fig = Figure(figsize=kw.pop("figsize"))
-        return fig, fig.subplots(*shape, **kw)
-
+    every = _decimated(t)
+    td = t[every]
+    transient = float(metrics.get("summary", {}).get("transient", 0.0))
     events = metrics.get("events", [])
 
-    def save(fig, name):
-        # Every time axis marks the run's events (a dotted line where each took effect).
-        if events and name != "fig6_learned_dynamics.png":
-            for ax in fig.axes:
-                lo, hi = ax.get_xlim()
-                for e in events:
-                    if lo <= e["t_applied"] <= hi:
-                        ax.axvline(e["t_applied"], color="0.35", lw=0.9, ls=":", zorder=0)
-            fig.axes[0].text(0.995, 0.99, "dotted: " + ", ".join(
-                f"{e['kind']} t={e['t_applied']:g} s" for e in events[:4]),
-                transform=fig.axes[0].transAxes, ha="right", va="top", fontsize=7,
-                color="0.3")
-        figures[name.removesuffix(".png")] = fig
+    def style(i: int) -> dict:
+        return {"color": colors[i], "ls": LINESTYLES[(i // 10 + i) % len(LINESTYLES)]}
 
-    # Fig. 3: tracking error per agent.
+    def subplots(rows: int, cols: int, width: float, height: float, **kw):
+        fig = Figure(figsize=(width, height), layout="constrained")
+        return fig, fig.subplots(rows, cols, squeeze=False, **kw)
+
+    def time_axis(ax) -> None:
+        """Shade the transient, dot the events, grid."""
+        if transient > 0 and len(t) and t[-1] > 0:
+            ax.axvspan(0.0, min(transient, t[-1]), color="0.93", zorder=0, lw=0)
+        for e in events:
+            ax.axvline(e["t_applied"], color="0.35", lw=0.9, ls=":", zorder=0)
+        ax.set_xlim(t[0], t[-1])
+        ax.grid(alpha=0.3)
+
+    def legend(fig, extra: list | None = None) -> None:
+        handles, labels = fig.axes[0].get_legend_handles_labels()
+        from matplotlib.patches import Patch
+
+        if transient > 0:
+            handles.append(Patch(color="0.93"))
+            labels.append(f"transient (t < {transient:g} s)")
+        if events:
+            from matplotlib.lines import Line2D
+
+            handles.append(Line2D([], [], color="0.35", lw=0.9, ls=":"))
+            labels.append("events: " + ", ".join(f"{e['kind']} {e['t_applied']:g} s"
+                                                  for e in events[:3]))
+        for h, lab in extra or []:
+            handles.append(h)
+            labels.append(lab)
+        fig.legend(handles, labels, loc="outside right upper", fontsize=8)
+
+    # Fig. 3: tracking error per agent, linear and log.
     err = np.linalg.norm(tr["q"] - tr["q_leader"][:, None, :], axis=2)
-    fig, axes = subplots(1, 2, figsize=(11, 4))
+    fig, axes = subplots(1, 2, 13, 4.2)
     for i in range(N):
-        axes[0].plot(t, err[:, i], color=colors[i], lw=1, label=f"agent {i + 1}")
-        axes[1].semilogy(t, np.maximum(err[:, i], 1e-12), color=colors[i], lw=1)
-    axes[0].set_xlim(t[0], min(t[-1], 20.0))
-    axes[0].set(xlabel="time [s]", ylabel=r"$|q_i - x_{01}|$ [rad]",
-                title="Tracking error (first 20 s)")
-    axes[1].set(xlabel="time [s]", ylabel=r"$|q_i - x_{01}|$ [rad]",
-                title="Tracking error (log scale)")
-    axes[0].legend(fontsize=8)
-    for ax in axes:
-        ax.grid(alpha=0.3)
-    fig.tight_layout()
-    save(fig, "fig3_tracking_error.png")
+        axes[0, 0].plot(td, err[every, i], lw=1, label=f"agent {i + 1}", **style(i))
+        axes[0, 1].semilogy(td, err[every, i], lw=1, **style(i))
+    axes[0, 0].set(xlabel="time [s]", ylabel=r"$|q_i - x_{01}|$ [rad]", title="Tracking error")
+    axes[0, 1].set(xlabel="time [s]", ylabel=r"$|q_i - x_{01}|$ [rad]",
+                   title="Tracking error (log scale)")
+    _log_limits(axes[0, 1], err[t > 0], 5)
+    for ax in axes.flat:
+        time_axis(ax)
+    legend(fig)
+    figures["fig3_tracking_error"] = fig
 
-    # Fig. 4: joint angles vs estimator vs leader.
-    fig, axes = subplots(n, 1, figsize=(11, 2.6 * n), sharex=True, squeeze=False)
-    shown = t <= min(t[-1], 20.0)
-    for j in range(n):
-        ax = axes[j, 0]
-        for i in range(N):
-            ax.plot(t[shown], tr["q"][shown, i, j], color=colors[i], lw=1,
-                    label=f"agent {i + 1} $q$" if j == 0 else None)
-            ax.plot(t[shown], tr["xhat1"][shown, i, j], color=colors[i], lw=0.8, ls=":")
-        ax.plot(t[shown], tr["q_leader"][shown, j], color="k", lw=1.6, ls="--", label="leader")
-        ax.set_ylabel(f"joint {j + 1} [rad]")
-        ax.grid(alpha=0.3)
-    axes[0, 0].set_title(
-        r"Joint angles (solid), estimator $\hat{x}_{i1}$ (dotted), leader (dashed)")
-    axes[0, 0].legend(fontsize=7, ncol=min(N + 1, 6))
-    axes[-1, 0].set_xlabel("time [s]")
-    fig.tight_layout()
-    save(fig, "fig4_joint_tracking.png")
-
-    # Fig. 5: NN weight convergence (norm of each joint's weight vector), one panel per
-    # joint on a grid (readable at 7 joints).
+    # Fig. 4: each joint against the leader's reference, the whole run.
     rows, cols = _grid(n)
-    fig, axes = subplots(rows, cols, figsize=(4.6 * cols, 3.2 * rows), squeeze=False)
+    fig, axes = subplots(rows, cols, 4.6 * cols + 2.0, 2.9 * rows)
     for j in range(n):
         ax = axes.flat[j]
         for i in range(N):
-            ax.plot(t, tr["W_norm"][:, i, j], color=colors[i], lw=1, label=f"agent {i + 1}")
-        ax.set(xlabel="time [s]", ylabel=rf"$\|\hat W_{{i{j + 1}}}\|$ [N m]",
-               title=f"NN weights, joint {j + 1}")
-        ax.grid(alpha=0.3)
+            ax.plot(td, tr["q"][every, i, j], lw=1, label=f"agent {i + 1} $q_i$" if j == 0
+                    else None, **style(i))
+        ax.plot(td, tr["q_leader"][every, j], color="k", lw=1.2, ls=(0, (1, 1)),
+                label="leader $x_{01}$" if j == 0 else None)
+        ax.set(xlabel="time [s]", ylabel=f"joint {j + 1} [rad]")
+        time_axis(ax)
     for ax in list(axes.flat)[n:]:
         ax.set_visible(False)
-    axes.flat[0].legend(fontsize=8)
-    fig.tight_layout()
-    save(fig, "fig5_weight_convergence.png")
+    fig.suptitle("Joint angles and the leader's reference")
+    legend(fig)
+    figures["fig4_joint_tracking"] = fig
 
-    # Fig. 6: the saved model (Wbar^T S on the leader's orbit) against the true H (RNEA), one
-    # panel per joint on a grid, every agent in its colour (true solid, saved dashed).
+    # Fig. 5: NN weight convergence (norm of each joint's weight vector).
+    fig, axes = subplots(rows, cols, 4.6 * cols + 2.0, 2.9 * rows)
+    for j in range(n):
+        ax = axes.flat[j]
+        for i in range(N):
+            ax.plot(td, tr["W_norm"][every, i, j], lw=1, label=f"agent {i + 1}" if j == 0
+                    else None, **style(i))
+        ax.set(xlabel="time [s]", ylabel=rf"$\|\hat W_{{i{j + 1}}}\|$ [N m]",
+               title=f"NN weights, joint {j + 1}")
+        time_axis(ax)
+    for ax in list(axes.flat)[n:]:
+        ax.set_visible(False)
+    legend(fig)
+    figures["fig5_weight_convergence"] = fig
+
+    # Fig. 6: the saved model (Wbar^T S on the leader's orbit) against the true H (RNEA).
     if orbit:
         to, Hh, Ht = orbit["t"], orbit["H_hat"], orbit["H_rnea"]
         last = to >= to[-1] - metrics["summary"]["tail_duration"]
-        fig, axes = subplots(rows, cols, figsize=(4.6 * cols, 3.2 * rows + 0.4),
-                             squeeze=False)
+        fig, axes = subplots(rows, cols, 4.6 * cols + 2.0, 2.9 * rows + 0.4)
         for j in range(n):
             ax = axes.flat[j]
             for i in range(N):
-                ax.plot(to[last], Ht[last, i, j], color=colors[i], lw=1.4,
-                        label=f"agent {i + 1} true H (RNEA)" if j == 0 else None)
-                ax.plot(to[last], Hh[last, i, j], color="k" if N == 1 else colors[i], lw=1.0,
-                        ls="--", label=r"saved $\bar W^T S$" if j == 0 and i == 0 else None)
+                ax.plot(to[last], Ht[last, i, j], color=colors[i], lw=1.6, alpha=0.6,
+                        label=f"agent {i + 1}: true H (RNEA)" if j == 0 else None)
+                ax.plot(to[last], Hh[last, i, j], color=colors[i], lw=1.0, ls="--",
+                        label=rf"agent {i + 1}: saved $\bar W^T S$" if j == 0 else None)
             ax.set(xlabel="time [s]", ylabel=f"H{j + 1} [N m]", title=f"joint {j + 1}")
             ax.grid(alpha=0.3)
         for ax in list(axes.flat)[n:]:
             ax.set_visible(False)
-        axes.flat[0].legend(fontsize=7)
         fig.suptitle("Learned dynamics on the leader's orbit (last two periods)")
-        fig.tight_layout()
-        save(fig, "fig6_learned_dynamics.png")
+        fig.legend(*axes.flat[0].get_legend_handles_labels(), loc="outside right upper",
+                   fontsize=8)
+        figures["fig6_learned_dynamics"] = fig
 
     # Estimator errors (Theorem 1).
-    fig, axes = subplots(1, 2, figsize=(11, 4))
+    fig, axes = subplots(1, 2, 13, 4.2)
     for i in range(N):
-        axes[0].semilogy(t, np.maximum(tr["chi_error"][:, i], 1e-16), color=colors[i], lw=1,
-                         label=f"agent {i + 1}")
-        axes[1].semilogy(t, np.maximum(tr["A_error"][:, i], 1e-16), color=colors[i], lw=1)
-    axes[0].set(xlabel="time [s]", ylabel=r"$|\hat\chi_i - \chi_0|$",
-                title="Estimator state error")
-    axes[1].set(xlabel="time [s]", ylabel=r"$\|\hat A_i - A_0\|_F$",
-                title="Estimator matrix error")
-    axes[0].legend(fontsize=8)
-    for ax in axes:
-        ax.grid(alpha=0.3, which="both")
-        ax.set_xlim(t[0], min(t[-1], 40.0))
-    fig.tight_layout()
-    save(fig, "estimator_errors.png")
+        axes[0, 0].semilogy(td, tr["chi_error"][every, i], lw=1, label=f"agent {i + 1}",
+                            **style(i))
+        axes[0, 1].semilogy(td, tr["A_error"][every, i], lw=1, **style(i))
+    axes[0, 0].set(xlabel="time [s]", ylabel=r"$|\hat\chi_i - \chi_0|$ [rad, rad/s]",
+                   title="Estimator state error")
+    axes[0, 1].set(xlabel="time [s]", ylabel=r"$\|\hat A_i - A_0\|_F$ [1/s]",
+                   title="Estimator matrix error")
+    _log_limits(axes[0, 0], tr["chi_error"], 12)
+    _log_limits(axes[0, 1], tr["A_error"], 12)
+    for ax in axes.flat:
+        time_axis(ax)
+    legend(fig)
+    figures["estimator_errors"] = fig
     return figures
