@@ -11,6 +11,11 @@ import sys
 from pathlib import Path
 
 import matplotlib
+import pytest
+
+# The README's example runs four scenarios: the full suite.
+pytestmark = pytest.mark.slow
+
 
 REPO = Path(__file__).resolve().parents[1]
 

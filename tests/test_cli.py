@@ -176,6 +176,7 @@ def test_unwritable_output_is_one_line(tmp_path, capsys):
     assert len(err) == 1 and err[0].startswith("cdl-el: error:") and "/proc" in err[0]
 
 
+@pytest.mark.slow
 def test_reuse_alone_reruns_that_runs_scenario(tmp_path):
     """`cdl-el --reuse RUN --duration 50` on a UR5 run needs no other option: the run's own
     scenario comes back, frozen; a folder that is not a run is a one-line error."""

@@ -9,12 +9,17 @@ from __future__ import annotations
 
 import copy
 
+import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from cdl_el import config
 from cdl_el.errors import CdlError
 from cdl_el.scenario import build
+
+# Hundreds of generated configs built: the full suite.
+pytestmark = pytest.mark.slow
+
 
 BASE = config.read_raw(config.bundled_config_path())
 BASE_DIR = config.bundled_config_path().parent

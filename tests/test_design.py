@@ -104,6 +104,7 @@ def test_design_reads_the_nominal_arm_only():
     assert plain.config["simulation"]["dt"] == varied.config["simulation"]["dt"]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", sorted(ROBOTS))
 def test_leader_respects_position_and_speed_limits(name):
     """The designed leader stays inside every joint's limits and below half its URDF speed

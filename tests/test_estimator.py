@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from scipy.linalg import expm
 
 from cdl_el.graph import Graph, paper_tree_edges
@@ -55,6 +56,7 @@ def test_matrix_error_follows_exact_solution():
         np.testing.assert_allclose((Ahat[k] - A0).reshape(5, -1), exact, atol=1e-10)
 
 
+@pytest.mark.slow
 def test_state_error_converges_exponentially():
     """|chihat_i - chi0| and |Ahat_i - A0| drop below 1e-3 by 20 s and keep decaying
     exponentially: log-error falls linearly with a rate of at least 0.5 per second."""
@@ -71,6 +73,7 @@ def test_state_error_converges_exponentially():
     assert chi_err[-1] < 1e-7
 
 
+@pytest.mark.slow
 def test_second_derivative_matches_finite_difference():
     """estimator_second_derivative is the time derivative of chihat' along the flow."""
     graph = Graph(5, paper_tree_edges())

@@ -13,8 +13,12 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from cdl_el.app.cli import main
+
+# Subprocess runs with signals and reruns: the full suite.
+pytestmark = pytest.mark.slow
 
 
 def digest(path: Path) -> str:

@@ -19,6 +19,10 @@ from conftest import saved_model_torque
 from cdl_el.app.cli import main
 from cdl_el.world.planar_arm import planar_chain_urdf
 
+# 200 s UR5 and Panda runs: the full suite, not the quick tier.
+pytestmark = pytest.mark.slow
+
+
 REPO = Path(__file__).resolve().parents[1]
 PLANAR = {
     2: [(2.0, 0.35, 0.06125), (0.85, 0.31, 0.02042)],

@@ -10,9 +10,13 @@ import json
 
 import numpy as np
 import pinocchio as pin
+import pytest
 from conftest import load_run, run_cli, saved_model_torque
 
 from cdl_el.config import tomllib
+
+# Full 300 s paper runs: the full suite, not the quick tier.
+pytestmark = pytest.mark.slow
 
 
 def tail_rms(run: dict) -> np.ndarray:

@@ -11,6 +11,10 @@ from cdl_el import config
 from cdl_el.scenario import build
 from cdl_el.simulation.reference import simulate
 
+# The plain reference implementation over 20 s: the full suite.
+pytestmark = pytest.mark.slow
+
+
 REPO = Path(__file__).resolve().parents[1]
 
 
