@@ -130,38 +130,33 @@ def make_figures(tr: dict[str, np.ndarray], metrics: dict,
     legend(fig)
     figures["fig3_tracking_error"] = fig
 
-    # Fig. 4: each joint against the leader's reference, the whole run.
     rows, cols = _grid(n)
-    fig, axes = subplots(rows, cols, 4.6 * cols + 2.0, 2.9 * rows)
-    for j in range(n):
-        ax = axes.flat[j]
-        for i in range(N):
-            ax.plot(td, tr["q"][every, i, j], lw=1, label=f"agent {i + 1} $q_i$" if j == 0
-                    else None, **style(i))
-        ax.plot(td, tr["q_leader"][every, j], color="k", lw=1.2, ls=(0, (1, 1)),
-                label="leader $x_{01}$" if j == 0 else None)
-        ax.set(xlabel="time [s]", ylabel=f"joint {j + 1} [rad]")
-        time_axis(ax)
-    for ax in list(axes.flat)[n:]:
-        ax.set_visible(False)
-    fig.suptitle("Joint angles and the leader's reference")
-    legend(fig)
-    figures["fig4_joint_tracking"] = fig
 
+    def per_joint(name: str, key: str, label: str, ylabel, title, reference=None) -> None:
+        """One panel per joint of signal ``tr[key]`` for every agent (and a reference)."""
+        fig, axes = subplots(rows, cols, 4.6 * cols + 2.0, 2.9 * rows)
+        for j in range(n):
+            ax = axes.flat[j]
+            for i in range(N):
+                ax.plot(td, tr[key][every, i, j], lw=1,
+                        label=f"agent {i + 1}{label}" if j == 0 else None, **style(i))
+            if reference is not None:
+                ax.plot(td, reference[every, j], color="k", lw=1.2, ls=(0, (1, 1)),
+                        label="leader $x_{01}$" if j == 0 else None)
+            ax.set(xlabel="time [s]", ylabel=ylabel(j), title=title(j))
+            time_axis(ax)
+        for ax in list(axes.flat)[n:]:
+            ax.set_visible(False)
+        legend(fig)
+        figures[name] = fig
+
+    # Fig. 4: each joint against the leader's reference, the whole run.
+    per_joint("fig4_joint_tracking", "q", " $q_i$", lambda j: f"joint {j + 1} [rad]",
+              lambda j: f"joint {j + 1} and the leader's reference", tr["q_leader"])
     # Fig. 5: NN weight convergence (norm of each joint's weight vector).
-    fig, axes = subplots(rows, cols, 4.6 * cols + 2.0, 2.9 * rows)
-    for j in range(n):
-        ax = axes.flat[j]
-        for i in range(N):
-            ax.plot(td, tr["W_norm"][every, i, j], lw=1, label=f"agent {i + 1}" if j == 0
-                    else None, **style(i))
-        ax.set(xlabel="time [s]", ylabel=rf"$\|\hat W_{{i{j + 1}}}\|$ [N m]",
-               title=f"NN weights, joint {j + 1}")
-        time_axis(ax)
-    for ax in list(axes.flat)[n:]:
-        ax.set_visible(False)
-    legend(fig)
-    figures["fig5_weight_convergence"] = fig
+    per_joint("fig5_weight_convergence", "W_norm", "",
+              lambda j: rf"$\|\hat W_{{i{j + 1}}}\|$ [N m]",
+              lambda j: f"NN weights, joint {j + 1}")
 
     # Fig. 6: the saved model (Wbar^T S on the leader's orbit) against the true H (RNEA).
     if orbit:
