@@ -3,7 +3,13 @@
 Checks WebGL, one scene node per arm and per ghost, the animation length, link world
 positions after seeking against Pinocchio's forward kinematics of the recorded q (1e-4 m),
 a screenshot that shows the arms, and that nothing outside localhost / file:// is requested.
-Skipped only where no Chromium is installed (``.ci/run`` installs Debian's).
+What a person sees, at the clip's start, with the page's own camera: every label is upright
+and readable (ray casts through its top and bottom hit the top and bottom of its picture;
+tall enough; dark text on a light plate, in the texture and in the screenshot), the legend
+names the solid arm and the ghost's colour, the ghost has a colour no arm has, the row of
+arms fills the page's width with each arm in view, and (five UR5s over 20 s) each arm
+takes its fifth of the width, the ghost shows where it sits on its arm (t = 0), and the page
+is at most 10 MB. Skipped only where no Chromium is installed (``.ci/run`` installs Debian's).
 """
 
 from __future__ import annotations
@@ -29,6 +35,7 @@ ARGS = ["--no-sandbox", "--enable-unsafe-swiftshader", "--disable-background-net
         "--disable-component-update", "--disable-sync", "--no-first-run",
         "--use-angle=swiftshader"]
 START, END, FPS, SEEK = 2.0, 8.0, 25.0, 4.4
+VIEWPORT = {"width": 1000, "height": 700}
 
 
 @pytest.fixture(scope="module")
@@ -93,6 +100,184 @@ POSITIONS_JS = """([agent, t]) => {
 }"""
 
 
+LAYOUT_JS = """(agents) => {
+  // Every vertex of every arm and ghost at the clip's start, through the page's camera:
+  // their extents as fractions of the canvas (x from the left, y from the top).
+  const THREE = MeshCat.THREE, cam = viewer.camera;
+  viewer.animator.play();
+  viewer.animator.pause();
+  viewer.animator.seek(0);
+  viewer.scene.updateMatrixWorld(true);
+  cam.updateMatrixWorld();
+  const cdl = viewer.scene_tree.children['meshcat'].children['cdl'];
+  const v = new THREE.Vector3(), out = {};
+  for (const a of agents) for (const kind of ['agent', 'ghost']) {
+    let x0 = Infinity, x1 = -Infinity, y0 = Infinity, y1 = -Infinity;
+    cdl.children[kind + '_' + a].object.traverse(o => {
+      if (!o.isMesh) return;
+      const p = o.geometry.attributes.position;
+      for (let i = 0; i < p.count; i++) {
+        v.fromBufferAttribute(p, i).applyMatrix4(o.matrixWorld).project(cam);
+        x0 = Math.min(x0, v.x); x1 = Math.max(x1, v.x);
+        y0 = Math.min(y0, v.y); y1 = Math.max(y1, v.y);
+      }
+    });
+    out[kind + '_' + a] = [(x0 + 1) / 2, (x1 + 1) / 2, (1 - y1) / 2, (1 - y0) / 2];
+  }
+  return out;
+}"""
+
+LABELS_JS = """(agents) => {
+  // Each label as drawn: ray casts from the camera through screen points find which point of
+  // the label's picture (texture u, v; v = 1 is the picture's top row) is seen there.
+  const THREE = MeshCat.THREE, cam = viewer.camera;
+  viewer.scene.updateMatrixWorld(true);
+  cam.updateMatrixWorld();
+  const cdl = viewer.scene_tree.children['meshcat'].children['cdl'];
+  const el = viewer.renderer.domElement, W = el.clientWidth, H = el.clientHeight;
+  const rc = new THREE.Raycaster(), out = {};
+  const lin = c => (c /= 255) <= 0.03928 ? c / 12.92 : Math.pow((c + 0.055) / 1.055, 2.4);
+  const lum = (r, g, b) => 0.2126 * lin(r) + 0.7152 * lin(g) + 0.0722 * lin(b);
+  for (const a of agents) {
+    const s = cdl.children['label_' + a].children['<object>'].object;
+    const c = new THREE.Vector3().setFromMatrixPosition(s.matrixWorld).project(cam);
+    const uvAt = (x, y) => {
+      rc.setFromCamera(new THREE.Vector2(x, y), cam);
+      const hit = rc.intersectObject(s);
+      return hit.length ? [hit[0].uv.x, hit[0].uv.y] : null;
+    };
+    const edge = (dx, dy) => {  // walk from the centre in steps of one pixel until off the label
+      let k = 0;
+      while (k < 2000 && uvAt(c.x + (k + 1) * dx, c.y + (k + 1) * dy)) k++;
+      return k;
+    };
+    const sx = 2 / W, sy = 2 / H;
+    const up = edge(0, sy), down = edge(0, -sy), left = edge(-sx, 0), right = edge(sx, 0);
+    // contrast of the picture: its text (darkest 3 % of opaque pixels) against its plate (median)
+    const img = s.material.map.image, cv = document.createElement('canvas');
+    cv.width = img.width; cv.height = img.height;
+    const ctx = cv.getContext('2d');
+    ctx.drawImage(img, 0, 0);
+    const d = ctx.getImageData(0, 0, cv.width, cv.height).data, L = [];
+    for (let i = 0; i < d.length; i += 4) if (d[i + 3] > 200) L.push(lum(d[i], d[i + 1], d[i + 2]));
+    L.sort((p, q) => p - q);
+    const dark = L[Math.floor(0.03 * L.length)], light = L[Math.floor(0.5 * L.length)];
+    out[a] = {type: s.type, flipY: s.material.map.flipY, rotation: s.material.rotation,
+              centre: [(c.x + 1) / 2 * W, (1 - c.y) / 2 * H],
+              height: up + down, width: left + right,
+              top: uvAt(c.x, c.y + 0.6 * up * sy), bottom: uvAt(c.x, c.y - 0.6 * down * sy),
+              left: uvAt(c.x - 0.6 * left * sx, c.y), right: uvAt(c.x + 0.6 * right * sx, c.y),
+              contrast: (light + 0.05) / (dark + 0.05)};
+  }
+  return out;
+}"""
+
+LEGEND_JS = """() => {
+  const e = document.getElementById('cdl-legend');
+  if (!e) return null;
+  const r = e.getBoundingClientRect();
+  const cdl = viewer.scene_tree.children['meshcat'].children['cdl'];
+  const colours = kind => {
+    const out = new Set();
+    for (const name in cdl.children) {
+      if (!name.startsWith(kind)) continue;
+      cdl.children[name].object.traverse(o => {
+        if (o.isMesh) out.add(o.material.color.getHexString() + '/'
+                              + o.material.opacity.toFixed(2));
+      });
+    }
+    return [...out];
+  };
+  return {text: e.innerText, rect: [r.left, r.top, r.right, r.bottom],
+          display: getComputedStyle(e).display, visibility: getComputedStyle(e).visibility,
+          swatches: [...e.querySelectorAll('.sw')].map(x => getComputedStyle(x).backgroundColor),
+          agent: colours('agent_'), ghost: colours('ghost_')};
+}"""
+
+
+FIT_JS = """() => {
+  // The points the camera was fitted to (the arms' sweep over the run, the labels), through
+  // the page's camera: how far they reach towards the left/right and bottom/top edges.
+  const THREE = MeshCat.THREE, cam = viewer.camera;
+  cam.updateMatrixWorld();
+  const v = new THREE.Vector3(), pts = cam.cdl_fit.points;
+  let l = 0, r = 0, b = 0, t = 0;
+  for (const p of pts) {
+    v.fromArray(p).project(cam);
+    l = Math.max(l, -v.x); r = Math.max(r, v.x); b = Math.max(b, -v.y); t = Math.max(t, v.y);
+  }
+  return {n: pts.length, x: [l, r], y: [b, t]};
+}"""
+
+
+def ghost_coloured(img: np.ndarray) -> np.ndarray:
+    """Pixels of the ghost's green (over an arm or the blue background)."""
+    r, g, b = img[..., 0], img[..., 1], img[..., 2]
+    return (g > 0.5) & (g > r + 0.2) & (g > b + 0.1)
+
+
+def luminance(img: np.ndarray) -> np.ndarray:
+    return img[..., :3] @ np.array([0.2126, 0.7152, 0.0722])
+
+
+def check_view(page, agents: list[int], tmp: Path) -> dict:
+    """Labels, legend, ghost colour and framing at the clip's start, as the page shows them;
+    returns the measured layout and labels."""
+    from cdl_el.app.playback import GHOST_COLOR
+
+    layout = page.evaluate(LAYOUT_JS, agents)
+    page.wait_for_timeout(300)
+    shot = tmp / "start.png"
+    page.screenshot(path=str(shot))
+    import matplotlib.image as mpimg
+
+    img = mpimg.imread(shot)[..., :3]
+    H, W = img.shape[:2]
+    labels = page.evaluate(LABELS_JS, agents)
+    for a in agents:
+        lab = labels[str(a)]
+        assert lab["type"] == "Sprite" and lab["rotation"] == 0 and lab["flipY"], lab
+        # upright: the picture's top is seen above its bottom, its left left of its right
+        assert lab["top"] and lab["bottom"] and lab["top"][1] > lab["bottom"][1] + 0.3, lab
+        assert lab["left"] and lab["right"] and lab["left"][0] < lab["right"][0] - 0.3, lab
+        assert lab["height"] >= 20 and lab["width"] >= 3 * lab["height"] - 4, lab  # pixels
+        assert lab["contrast"] >= 7, lab  # WCAG AAA for text
+        x, y = lab["centre"]
+        box = img[int(y - 0.3 * lab["height"]):int(y + 0.3 * lab["height"]),
+                  int(x - 0.4 * lab["width"]):int(x + 0.4 * lab["width"])]
+        L = luminance(box)
+        assert np.quantile(L, 0.5) > 0.8 and np.quantile(L, 0.02) < 0.2, (a, lab)
+        # the label belongs to its arm: it is under it and nearest to it
+        x0, x1, _, y1 = layout[f"agent_{a}"]
+        centres = {b: 0.5 * (layout[f"agent_{b}"][0] + layout[f"agent_{b}"][1]) for b in agents}
+        assert min(centres, key=lambda b: abs(centres[b] - x / W)) == a, (a, x / W, centres)
+        assert y / H > y1 - 0.02, (a, y / H, y1)
+    legend = page.evaluate(LEGEND_JS)
+    assert legend and legend["display"] != "none" and legend["visibility"] == "visible"
+    assert "agent" in legend["text"] and "leader" in legend["text"] and "green" in legend["text"]
+    left, top, right, bottom = legend["rect"]
+    assert 0 <= left < right <= W and 0 <= top < bottom <= 0.2 * H, legend
+    rgb = [round(255 * c) for c in GHOST_COLOR[:3]]
+    assert legend["swatches"][1] == f"rgba({rgb[0]}, {rgb[1]}, {rgb[2]}, {GHOST_COLOR[3]:g})"
+    ghost = f"{rgb[0]:02x}{rgb[1]:02x}{rgb[2]:02x}/{GHOST_COLOR[3]:.2f}"
+    assert legend["ghost"] == [ghost], legend
+    assert all(c.split("/")[0] != ghost.split("/")[0] for c in legend["agent"]), legend
+    # framing: the camera shows all the arms sweep over the run and their labels, tightly
+    # (to the page's edges, left and right or top and bottom); every arm and ghost in view,
+    # left to right in agent order, the row over most of the width
+    fit = page.evaluate(FIT_JS)
+    assert fit["n"] > 0 and max(fit["x"] + fit["y"]) <= 1.0 + 1e-6, fit
+    assert min(fit["x"]) >= 0.95 or min(fit["y"]) >= 0.95, fit
+    assert abs(fit["x"][0] - fit["x"][1]) < 0.02 and abs(fit["y"][0] - fit["y"][1]) < 0.02, fit
+    for name, (x0, x1, y0, y1) in layout.items():
+        assert 0 <= x0 < x1 <= 1 and 0 <= y0 < y1 <= 1, (name, layout[name])
+    lefts = [layout[f"agent_{a}"][0] for a in agents]
+    assert lefts == sorted(lefts)
+    span = [min(v[0] for v in layout.values()), max(v[1] for v in layout.values())]
+    assert span[1] - span[0] >= 0.6, span
+    return {"layout": layout, "labels": labels, "img": img, "span": span}
+
+
 def check_page(page, run_dir: Path, agents: list[int], start: float, end: float, tmp: Path,
                requests: list[str]) -> None:
     page.wait_for_function("typeof viewer !== 'undefined' && viewer.animator.actions.length > 0",
@@ -121,6 +306,9 @@ def check_page(page, run_dir: Path, agents: list[int], start: float, end: float,
     # Background is a smooth vertical gradient; the arms are strongly coloured pixels.
     orange = (img[..., 0] > 0.7) & (img[..., 1] > 0.3) & (img[..., 1] < 0.6) & (img[..., 2] < 0.3)
     assert orange.sum() > 200, orange.sum()
+    # the ghost: where it is apart from its arm, its colour shows
+    assert ghost_coloured(img).sum() > 200, ghost_coloured(img).sum()
+    check_view(page, agents, tmp)
     external = [u for u in requests if urlparse(u).scheme not in ("file", "data", "blob")
                 and urlparse(u).hostname not in ("localhost", "127.0.0.1", None)]
     assert not external, external
@@ -131,7 +319,7 @@ def test_exported_html_in_chromium(run_dir, browser, tmp_path):
     html = tmp_path / "play.html"
     assert main(["play", str(run_dir), "--html", str(html), "--agents", "1,3", "--start",
                  str(START), "--end", str(END), "--fps", str(FPS)]) == 0
-    page = browser.new_page(viewport={"width": 1000, "height": 700})
+    page = browser.new_page(viewport=VIEWPORT)
     requests: list[str] = []
     page.on("request", lambda r: requests.append(r.url))
     page.goto(html.as_uri())
@@ -162,7 +350,7 @@ def test_live_server_in_chromium(run_dir, browser, tmp_path):
                 url = line.split()[1]
             assert proc.poll() is None, proc.stderr.read()
         assert url and urlparse(url).port == port
-        page = browser.new_page(viewport={"width": 1000, "height": 700})
+        page = browser.new_page(viewport=VIEWPORT)
         requests: list[str] = []
         page.on("request", lambda r: requests.append(r.url))
         page.goto(url)
@@ -190,3 +378,61 @@ def test_run_directory_without_trajectory(tmp_path, capsys):
     (tmp_path / "empty").mkdir()
     assert main(["play", str(tmp_path / "empty"), "--html", str(tmp_path / "x.html")]) == 2
     assert "no trajectory.npz" in capsys.readouterr().err
+
+
+# --- five UR5 arms over 20 s ---------------------------------------------------------------
+@pytest.fixture(scope="module")
+def ur5_page(tmp_path_factory) -> tuple[Path, Path, dict]:
+    """A 20 s run of five UR5s and its page at the default fps (what a user exports)."""
+    from cdl_el.app.playback import export_html
+
+    out = tmp_path_factory.mktemp("ur5") / "run"
+    assert main(["--robot", "ur5", "--agents", "5", "--duration", "20", "--no-figures",
+                 "--quiet", "--out", str(out)]) == 0
+    html = out.parent / "ur5.html"
+    info = export_html(out, html)
+    return out, html, info
+
+
+def test_five_ur5_page_is_at_most_10_mb(ur5_page):
+    """Meshes are sent once for all ten arms and ghosts; keyframes are float32 arrays."""
+    _, html, info = ur5_page
+    assert info["agents"] == [1, 2, 3, 4, 5] and info["duration"] == pytest.approx(20.0)
+    assert info["frames"] == 401  # 20 s at the default 20 fps
+    size = html.stat().st_size
+    print(f"five UR5s, 20 s at 20 fps: {size / 1e6:.2f} MB")
+    assert size <= 10e6, size
+
+
+def test_five_ur5_view_in_chromium(ur5_page, browser, tmp_path):
+    """Each of five UR5 arms takes its fifth of the page width at the start, the labels are
+    upright and readable, and the ghost (on its arm at t = 0) shows as a rim of its colour."""
+    run_dir, html, _ = ur5_page
+    page = browser.new_page(viewport=VIEWPORT)
+    page.goto(html.as_uri())
+    page.wait_for_function("typeof viewer !== 'undefined' && viewer.animator.actions.length > 0",
+                           timeout=120000)
+    agents = [1, 2, 3, 4, 5]
+    with np.load(run_dir / "trajectory.npz") as f:
+        assert np.allclose(f["q"][0], f["q_leader"][0])  # the ghost sits on its arm at t = 0
+    view = check_view(page, agents, tmp_path)
+    layout, labels, img = view["layout"], view["labels"], view["img"]
+    H, W = img.shape[:2]
+    widths = [layout[f"agent_{a}"][1] - layout[f"agent_{a}"][0] for a in agents]
+    # each arm's share of the width (between the midpoints to its neighbours' slots) ...
+    centres = [labels[str(a)]["centre"][0] / W for a in agents]
+    shares = np.diff(centres)
+    print("arm widths (fraction of the page width):", np.round(widths, 3),
+          "slots:", np.round(shares, 3))
+    assert np.all(shares >= 0.95 / 5), shares
+    # ... and the arm itself: five disjoint arms with room between them cannot each take a
+    # full fifth; each UR5 in its start pose spans at least 0.8 of a fifth
+    assert min(widths) >= 0.8 / 5, widths
+    grey = (img.min(axis=2) > 0.55) & (np.ptp(img, axis=2) < 0.12)
+    green = ghost_coloured(img)
+    for a in agents:
+        x0, x1, y0, y1 = layout[f"agent_{a}"]
+        box = (slice(int(y0 * H), int(y1 * H)), slice(int(x0 * W), int(x1 * W)))
+        assert grey[box].sum() > 1500, (a, grey[box].sum())  # the arm, not hidden by its ghost
+        assert green[box].sum() > 150, (a, green[box].sum())  # the ghost's rim around it
+    page.close()

@@ -1,42 +1,95 @@
 """Watching a run in the browser: meshcat playback, live or as one self-contained HTML file.
 
-Every selected agent is drawn at its own base offset along x (the row centred on the
-origin), labelled, with the leader's
-reference as a translucent "ghost" of the same arm at the same base, animated from the
+Every selected agent is drawn in its own slot of a row along x (the row centred on the
+origin), labelled, with the leader's reference as a translucent "ghost" of the same arm at
+the same base (one colour, :data:`GHOST_COLOR`, that no arm uses), animated from the
 recorded trajectory with meshcat's animation controls (play, pause, time slider, speed).
 
-Scene layout (meshcat paths): ``/cdl/agent_<i>`` (the arm, its visuals under
-``visuals/``), ``/cdl/ghost_<i>`` (the reference), ``/cdl/label_<i>``. Every root node
-carries the agent's base offset; the animation moves the visual nodes below it.
+Layout: a slot is as wide as the widest region an arm or its ghost sweeps over the run
+(plus a small gap), each arm centred in its slot, so neighbours never overlap; the default
+camera looks at the row from the front, slightly from above, from the distance that shows
+all the arms sweep over the run and the labels under them (the page fits it to its window,
+see :mod:`cdl_el.app.meshcat_server`). Labels are sprites: they always face the camera,
+upright, dark text on a light plate. The ghost is a shell slightly larger than its arm seen
+from inside, so where it sits on the arm (t = 0, exact tracking) the arm stays visible
+with a rim of the ghost's colour; a legend in the page says which is which.
 
-The HTML export needs no server: the meshcat commands are recorded exactly as the meshcat
-server would store them and packed with the viewer's JavaScript into one page. The live
-server's output is drained by a thread, so it never blocks on a full pipe.
+Scene (meshcat paths): ``/cdl/agent_<i>`` (the arm, its visuals under ``visuals/``),
+``/cdl/ghost_<i>`` (the reference), ``/cdl/label_<i>``. Every arm and ghost root carries the
+agent's base offset; the animation moves the visual nodes below it.
+
+Size: a mesh is sent once (vertices float32, faces uint16 where they fit) and named by
+every other arm and ghost that uses it; keyframes are float32 arrays. The HTML export needs
+no server: the meshcat commands are recorded as the meshcat server would store them and
+packed with the viewer's JavaScript into one page. The live server's output is drained by a
+thread, so it never blocks on a full pipe.
 """
 
 from __future__ import annotations
 
+import atexit
+import base64
 import contextlib
+import hashlib
 import io
 import json
 import os
 import re
+import signal
 import subprocess
 import sys
 import threading
+import uuid
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import pinocchio as pin
 
+from cdl_el.app.meshcat_server import GHOST_OPACITY, GHOST_RGB, page_parts
 from cdl_el.errors import CdlError, RunDirectoryError
 from cdl_el.world.robots import example_robot_data_share
 
-#: Spacing of the agents' bases along x [m] (at least; scaled by the arm's reach).
+#: Spacing of the agents' bases along x [m] when nothing was recorded (``run --view``).
 BASE_SPACING = 1.2
-GHOST_COLOR = [0.55, 0.55, 0.6, 0.35]
+#: The ghost's colour and opacity (RGBA).
+GHOST_COLOR = [*GHOST_RGB, GHOST_OPACITY]
+#: Default camera: vertical field of view, elevation above the row [deg], margin (fraction
+#: of the half-width kept free at the page's edges).
+CAMERA_FOV = 30.0
+CAMERA_ELEVATION = 15.0
+CAMERA_MARGIN = 0.02
+#: How much larger than its arm the ghost is drawn, as a fraction of the slot's width.
+GHOST_INFLATE = 0.015
+#: Free space between neighbouring sweeps, as a fraction of the widest sweep.
+SLOT_GAP = 0.03
+#: The aspect the camera position set from Python assumes (the page refits it).
+REFERENCE_ASPECT = 1.6
+_LAYOUT_SAMPLES = 400
+_OUTLINE_POINTS = 80
+
+
+@dataclass
+class MeshData:
+    """A triangle mesh (in its geometry frame, mesh scale applied), shared by key."""
+
+    key: str
+    vertices: np.ndarray  # (V, 3) float32
+    faces: np.ndarray  # (F, 3) uint16 or uint32
+
+
+@dataclass
+class Visual:
+    """One drawable geometry of an arm: a shared mesh or a meshcat primitive."""
+
+    name: str
+    index: int  # in the arm's visual model
+    parent_joint: int
+    color: list[float]  # RGBA
+    mesh: MeshData | None
+    shape: object | None
+    outline: np.ndarray  # (P, 3) points bounding the geometry, in its frame
 
 
 @dataclass
@@ -47,18 +100,27 @@ class PlaybackArm:
     name: str
     model: pin.Model
     visual_model: pin.GeometryModel
+    visuals: list[Visual] = field(default_factory=list)
 
 
 @dataclass
 class Recording:
-    """What playback needs from a run directory."""
+    """What playback needs from a run directory, and the row's layout."""
 
     run_dir: Path
     t: np.ndarray
     q: np.ndarray
     q_leader: np.ndarray
     arms: list[PlaybackArm]
-    spacing: float
+    spacing: float = 0.0
+    #: per drawn arm: the box [lo, hi] (2, 3) its arm and ghost sweep, in its base frame
+    sweeps: list[np.ndarray] = field(default_factory=list)
+    #: per drawn arm: vertices of the convex hull of that region (base frame)
+    hulls: list[np.ndarray] = field(default_factory=list)
+    #: per drawn arm: its 4x4 base pose
+    offsets: list[np.ndarray] = field(default_factory=list)
+    #: per drawn arm: label centre (world) and its width and height [m]
+    labels: list[tuple[np.ndarray, float, float]] = field(default_factory=list)
 
 
 def _package_dirs(run_dir: Path, source: str) -> list[str]:
@@ -80,6 +142,83 @@ def _visual_geometry(agent: int, model: pin.Model, urdf_text: str,
         return pin.GeometryModel()
 
 
+# --- geometry: meshes (shared by key), primitives, outlines ---------------------------------
+_MESHES: dict[tuple, tuple[MeshData, np.ndarray] | None] = {}
+
+
+def _mesh_data(vertices: np.ndarray, faces: np.ndarray) -> MeshData:
+    vertices = np.ascontiguousarray(vertices, dtype=np.float32)
+    faces = np.ascontiguousarray(faces, dtype=np.uint16 if len(vertices) < 65536 else np.uint32)
+    key = hashlib.sha1(vertices.tobytes() + faces.tobytes()).hexdigest()[:20]
+    return MeshData(key, vertices, faces)
+
+
+def _outline_of(points: np.ndarray, limit: int | None = _OUTLINE_POINTS) -> np.ndarray:
+    """The vertices of the convex hull of ``points`` (at most ``limit`` of them)."""
+    points = np.asarray(points, dtype=float).reshape(-1, 3)
+    with contextlib.suppress(Exception):
+        from scipy.spatial import ConvexHull
+
+        points = points[ConvexHull(points).vertices]
+    if limit is not None and len(points) > limit:
+        points = points[np.linspace(0, len(points) - 1, limit).astype(int)]
+    return points
+
+
+def _mesh_from_file(obj) -> tuple[MeshData, np.ndarray] | None:
+    path = getattr(obj, "meshPath", "")
+    if not path or not Path(path).is_file():
+        return None
+    cache_key = (str(path), tuple(np.round(np.asarray(obj.meshScale, dtype=float), 12)))
+    if cache_key not in _MESHES:
+        _MESHES[cache_key] = None
+        try:
+            import trimesh
+
+            mesh = trimesh.load(path, force="mesh")
+            if len(mesh.faces):
+                vertices = np.asarray(mesh.vertices, dtype=float) * np.asarray(obj.meshScale)
+                data = _mesh_data(vertices, np.asarray(mesh.faces))
+                _MESHES[cache_key] = (data, _outline_of(vertices))
+        except Exception:
+            pass
+    return _MESHES[cache_key]
+
+
+def _visuals(visual_model: pin.GeometryModel) -> list[Visual]:
+    """What to draw for each geometry object: a shared triangle mesh where the geometry is a
+    mesh file (or a BVH), otherwise meshcat's primitive (box, cylinder, ...)."""
+    from pinocchio.visualize import meshcat_visualizer as pmv
+
+    out = []
+    for k, obj in enumerate(visual_model.geometryObjects):
+        color = [float(c) for c in obj.meshColor]
+        mesh, shape, outline = None, None, None
+        if (found := _mesh_from_file(obj)) is not None:
+            mesh, outline = found
+        elif pmv.WITH_COAL and isinstance(obj.geometry, pmv.coal.ShapeBase):
+            with warnings.catch_warnings(), contextlib.suppress(Exception):
+                warnings.simplefilter("ignore")
+                shape = pmv.MeshcatVisualizer.loadPrimitive(None, obj)  # uses no state
+            if shape is not None:
+                obj.geometry.computeLocalAABB()
+                box = obj.geometry.aabb_local
+                lo, hi = np.asarray(box.min_), np.asarray(box.max_)
+                outline = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
+                                    for z in (lo[2], hi[2])])
+        else:
+            with contextlib.suppress(Exception):
+                m = pmv.loadMesh(obj.geometry)
+                mesh = _mesh_data(m.vertices, m.faces)
+                outline = _outline_of(m.vertices)
+        if mesh is None and shape is None:
+            warnings.warn(f"visual '{obj.name}' cannot be drawn; left out", stacklevel=3)
+            continue
+        out.append(Visual(obj.name, k, int(obj.parentJoint), color, mesh, shape, outline))
+    return out
+
+
+# --- loading and layout -------------------------------------------------------------------
 def load_recording(run_dir: str | Path, agents: list[int] | None = None) -> Recording:
     """Read trajectory.npz and robots/ of a run; raises RunDirectoryError with one line."""
     run_dir = Path(run_dir)
@@ -117,131 +256,374 @@ def load_recording(run_dir: str | Path, agents: list[int] | None = None) -> Reco
             raise RunDirectoryError(f"robots/agent_{i}.urdf of '{run_dir}' does not load: "
                                     f"{str(exc).splitlines()[0]}") from None
         geom = _visual_geometry(i, model, text, _package_dirs(run_dir, entry["source"]))
-        arms.append(PlaybackArm(i, entry.get("robot", f"agent_{i}"), model, geom))
-    reach = _reach(arms[0], q[0, chosen[0] - 1]) if arms else 1.0
-    return Recording(run_dir, t, q, q_leader, arms, max(BASE_SPACING, 2.2 * reach))
+        arms.append(PlaybackArm(i, entry.get("robot", f"agent_{i}"), model, geom,
+                                _visuals(geom)))
+    rec = Recording(run_dir, t, q, q_leader, arms)
+    stride = max(1, int(np.ceil(len(t) / _LAYOUT_SAMPLES)))
+    picks = np.unique(np.r_[np.arange(0, len(t), stride), len(t) - 1])
+    _layout(rec, [_sweep(arm, np.concatenate([q[picks, arm.agent - 1], q_leader[picks]]))
+                  for arm in arms])
+    return rec
 
 
 def live_recording(robots, q0: np.ndarray) -> Recording:
-    """A Recording without samples, for streaming a running simulation (``run --view``)."""
+    """A Recording without samples, for streaming a running simulation (``run --view``):
+    slots from each arm's reach at q0 in every direction."""
     arms = []
     for i, robot in enumerate(robots, start=1):
         model = pin.buildModelFromXML(robot.urdf_text)
         geom = _visual_geometry(i, model, robot.urdf_text, robot.package_dirs)
-        arms.append(PlaybackArm(i, robot.name, model, geom))
-    empty = np.zeros((0, *q0.shape))
-    return Recording(Path("."), np.zeros(0), empty, np.zeros((0, q0.shape[1])), arms,
-                     max(BASE_SPACING, 2.2 * _reach(arms[0], q0[0])))
-
-
-def _reach(arm: PlaybackArm, q0: np.ndarray) -> float:
-    data = arm.model.createData()
-    pin.forwardKinematics(arm.model, data, pin.integrate(arm.model, pin.neutral(arm.model), q0))
-    return float(max((np.linalg.norm(o.translation) for o in data.oMi), default=0.5))
-
-
-def base_offset(rec: Recording, index: int) -> np.ndarray:
-    """4x4 pose of the ``index``-th drawn agent's base (0-based order of rec.arms)."""
-    T = np.eye(4)
-    T[0, 3] = rec.spacing * (index - (len(rec.arms) - 1) / 2)  # the row is centred on 0
-    return T
+        arms.append(PlaybackArm(i, robot.name, model, geom, _visuals(geom)))
+    # no records: q0 (and the first arm's q0 for the ghosts) only to pose the scene at first
+    rec = Recording(Path("."), np.zeros(0), q0[None], q0[:1].copy(), arms)
+    sweeps = []
+    for arm in arms:
+        box, _ = _sweep(arm, q0[arm.agent - 1][None])
+        r = max(0.5 * BASE_SPACING, float(np.abs(box).max()))
+        box = np.array([[-r, -r, min(box[0, 2], 0.0)], [r, r, r]])
+        corners = np.array([[x, y, z] for x in box[:, 0] for y in box[:, 1] for z in box[:, 2]])
+        sweeps.append((box, corners))
+    _layout(rec, sweeps)
+    return rec
 
 
 def configuration(model: pin.Model, theta: np.ndarray) -> np.ndarray:
     return pin.integrate(model, pin.neutral(model), np.asarray(theta, dtype=float))
 
 
-def _label_png(text: str) -> bytes:
-    from matplotlib.figure import Figure  # no pyplot: the global backend stays as it is
+def _points(arm: PlaybackArm, data, gdata, theta: np.ndarray) -> np.ndarray:
+    """Outline points of the arm's visuals at theta, in its base frame."""
+    pin.forwardKinematics(arm.model, data, configuration(arm.model, theta))
+    if not arm.visuals:
+        return np.array([o.translation for o in data.oMi])
+    pin.updateGeometryPlacements(arm.model, data, arm.visual_model, gdata)
+    return np.concatenate([v.outline @ gdata.oMg[v.index].rotation.T
+                           + gdata.oMg[v.index].translation for v in arm.visuals])
 
-    fig = Figure(figsize=(2.0, 0.5), dpi=100)
-    fig.text(0.5, 0.5, text, ha="center", va="center", fontsize=20, color="black")
+
+def _sweep(arm: PlaybackArm, thetas: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The box [lo, hi] (2, 3) the arm's visuals cover over the configurations ``thetas``,
+    and the vertices of the convex hull of that region (both in the arm's base frame)."""
+    data, gdata = arm.model.createData(), pin.GeometryData(arm.visual_model)
+    hull, batch = np.zeros((0, 3)), []
+    for i, theta in enumerate(thetas):
+        batch.append(_points(arm, data, gdata, theta))
+        if len(batch) == 64 or i == len(thetas) - 1:
+            hull = _outline_of(np.concatenate([hull, *batch]), limit=None)
+            batch = []
+    if not arm.visuals:  # joint origins only: leave room for the links around them
+        hull = np.concatenate([hull + d for d in 0.05 * np.vstack([np.eye(3), -np.eye(3)])])
+    return np.array([hull.min(axis=0), hull.max(axis=0)]), hull
+
+
+def _layout(rec: Recording, swept: list[tuple[np.ndarray, np.ndarray]]) -> None:
+    """Equal slots along x, each arm's sweep centred in its slot; labels under the row."""
+    n = len(rec.arms)
+    sweeps = [box for box, _ in swept]
+    rec.hulls = [hull for _, hull in swept]
+    widths = [s[1, 0] - s[0, 0] for s in sweeps]
+    rec.spacing = float(max(widths, default=1.0) * (1.0 + SLOT_GAP))
+    rec.sweeps = sweeps
+    rec.offsets = []
+    for k, s in enumerate(sweeps):
+        T = np.eye(4)
+        T[0, 3] = rec.spacing * (k - (n - 1) / 2) - 0.5 * (s[0, 0] + s[1, 0])
+        rec.offsets.append(T)
+    if not sweeps:
+        rec.labels = []
+        return
+    z_lo = min(s[0, 2] for s in sweeps)
+    height = max(s[1, 2] for s in sweeps) - z_lo
+    h = min(0.16 * rec.spacing, max(0.035 * n * rec.spacing, 0.07 * height))
+    rec.labels = [(np.array([rec.spacing * (k - (n - 1) / 2), 0.0, z_lo - 0.75 * h]), 4.0 * h, h)
+                  for k in range(n)]
+
+
+def base_offset(rec: Recording, index: int) -> np.ndarray:
+    """4x4 pose of the ``index``-th drawn agent's base (0-based order of rec.arms)."""
+    return rec.offsets[index].copy()
+
+
+def _three(p) -> list[float]:
+    """meshcat's z-up world to three.js's y-up world (meshcat rotates its scene so)."""
+    x, y, z = (float(c) for c in p)
+    return [x, z, -y]
+
+
+def camera_fit(rec: Recording) -> dict:
+    """The default camera (three.js world coordinates, as the page fits it): the points to
+    keep in view (the hull of every arm's sweep, every label's corners), the row's centre,
+    the viewing direction."""
+    pts = [p for hull, T in zip(rec.hulls, rec.offsets, strict=True) for p in hull + T[:3, 3]]
+    for c, w, h in rec.labels:
+        pts += [c + np.array([dx, 0.0, dz]) for dx in (-w / 2, w / 2) for dz in (-h / 2, h / 2)]
+    pts3 = np.array([_three(p) for p in pts])
+    target = 0.5 * (pts3.min(axis=0) + pts3.max(axis=0))
+    e = np.radians(CAMERA_ELEVATION)
+    fit = {"target": target.tolist(), "dir": [0.0, float(np.sin(e)), float(np.cos(e))],
+           "right": [1.0, 0.0, 0.0], "up": [0.0, float(np.cos(e)), -float(np.sin(e))],
+           "fov": CAMERA_FOV, "margin": CAMERA_MARGIN}
+    # Only the points that decide the distance for some aspect are sent: the largest few
+    # of a + x / tx (right edge), a - x / tx (left), a + y / ty, a - y / ty (top, bottom).
+    q = pts3 - target
+    a, x, y = q @ fit["dir"], q @ fit["right"], q @ fit["up"]
+    ty = np.tan(np.radians(CAMERA_FOV) / 2) * (1 - CAMERA_MARGIN)
+    few = min(4, len(pts3))
+
+    def largest(score: np.ndarray) -> set[int]:
+        return set(np.argpartition(-score, few - 1)[:few].tolist())
+
+    keep = largest(a + y / ty) | largest(a - y / ty)
+    for tx in np.geomspace(0.02, 5.0, 48):  # aspects from about 0.08 to 20
+        keep |= largest(a + x / tx) | largest(a - x / tx)
+    fit["points"] = pts3[sorted(keep)].tolist()
+    return fit
+
+
+def camera_position(fit: dict, aspect: float) -> tuple[np.ndarray, np.ndarray]:
+    """Where the page puts the camera for ``aspect`` and what it looks at (the same
+    computation as its script): the nearest point that shows all ``fit["points"]``, shifted
+    so that they are centred on the page."""
+    ty = np.tan(np.radians(fit["fov"]) / 2) * (1 - fit["margin"])
+    tx = ty * aspect
+    c, u = np.array(fit["target"]), np.array(fit["dir"])
+    r, v = np.array(fit["right"]), np.array(fit["up"])
+    pts = np.array(fit["points"])
+
+    def distance() -> float:
+        q = pts - c
+        a = q @ u
+        return float(np.max(np.maximum(a + np.abs(q @ r) / tx, a + np.abs(q @ v) / ty)))
+
+    for _ in range(4):
+        d = distance()
+        q = pts - c
+        z = d - q @ u
+        x, y = q @ r / z, q @ v / z
+        c = c + 0.5 * (x.min() + x.max()) * d * r + 0.5 * (y.min() + y.max()) * d * v
+    return c + distance() * u, c
+
+
+# --- meshcat objects ----------------------------------------------------------------------
+_TYPED = {np.dtype(np.float32): ("Float32Array", 0x17), np.dtype(np.float64): ("Float32Array",
+          0x17), np.dtype(np.uint16): ("Uint16Array", 0x14), np.dtype(np.uint32):
+          ("Uint32Array", 0x16)}
+
+
+def _typed(array: np.ndarray):
+    """A JavaScript typed array (a msgpack extension type, as meshcat's viewer reads them);
+    float64 is sent as float32."""
+    import umsgpack
+
+    name, code = _TYPED[array.dtype]
+    if name == "Float32Array":
+        array = array.astype(np.float32)
+    return umsgpack.Ext(code, np.ascontiguousarray(array).tobytes())
+
+
+def _pack(array: np.ndarray) -> dict:
+    """A buffer attribute of a three.js geometry."""
+    return {"itemSize": 1 if array.ndim == 1 else array.shape[1], "type": _TYPED[array.dtype][0],
+            "array": _typed(array), "normalized": False}
+
+
+def _hex(rgb) -> int:
+    r, g, b = (int(round(255 * min(max(float(c), 0.0), 1.0))) for c in rgb[:3])
+    return (r << 16) + (g << 8) + b
+
+
+def _material(color, ghost: bool):
+    import meshcat.geometry as mg
+
+    if ghost:
+        # The inside of a shell slightly larger than the arm (the page inflates it): where
+        # the ghost sits on its arm (t = 0, exact tracking) the arm stays visible, ringed by
+        # the ghost's colour; elsewhere a translucent copy in that colour.
+        return mg.MeshLambertMaterial(
+            color=_hex(GHOST_RGB), opacity=GHOST_OPACITY, transparent=True, depthWrite=False,
+            side=1, emissive=_hex([0.35 * c for c in GHOST_RGB]))
+    return mg.MeshPhongMaterial(color=_hex(color), opacity=float(color[3]),
+                                transparent=float(color[3]) < 1.0)
+
+
+def _object_classes():
+    import meshcat.geometry as mg
+
+    class SharedMesh(mg.Object):
+        """A mesh whose geometry is sent with its first use and named by the others."""
+
+        def __init__(self, mesh: MeshData, material, carry: bool) -> None:
+            mg.SceneElement.__init__(self)
+            self.mesh, self.material, self.carry = mesh, material, carry
+
+        def lower(self):
+            guid = str(uuid.uuid1())
+            geom = {"uuid": guid, "type": "_cdl_shared", "key": self.mesh.key}
+            if self.carry:
+                geom["geometry"] = {"type": "BufferGeometry", "data": {
+                    "attributes": {"position": _pack(self.mesh.vertices)},
+                    "index": _pack(self.mesh.faces.reshape(-1))}}
+            data = {"metadata": {"version": 4.5, "type": "Object"}, "geometries": [geom],
+                    "materials": [],
+                    "object": {"uuid": self.uuid, "type": "Mesh", "geometry": guid,
+                               "material": self.material.uuid,
+                               "matrix": np.eye(4).ravel().tolist()}}
+            self.material.lower_in_object(data)
+            return data
+
+    class Sprite(mg.Object):
+        """A camera-facing picture of ``width`` x ``height`` metres, drawn over the scene."""
+
+        def __init__(self, png: bytes, width: float, height: float) -> None:
+            mg.SceneElement.__init__(self)
+            self.png, self.width, self.height = png, width, height
+
+        def lower(self):
+            data = {"metadata": {"version": 4.5, "type": "Object"}, "geometries": [],
+                    "materials": []}
+            texture = mg.ImageTexture(mg.PngImage(self.png)).lower_in_object(data)
+            material = {"uuid": str(uuid.uuid1()), "type": "SpriteMaterial", "map": texture,
+                        "transparent": True, "depthTest": False, "depthWrite": False,
+                        "sizeAttenuation": True}
+            data["materials"].append(material)
+            data["object"] = {"uuid": self.uuid, "type": "Sprite", "material": material["uuid"],
+                              "matrix": np.diag([self.width, self.height, 1.0, 1.0]).ravel()
+                              .tolist(), "renderOrder": 10}
+            return data
+
+    class Tagged(mg.Object):
+        """Another object with three.js userData (read by the page's script)."""
+
+        def __init__(self, inner, user_data: dict) -> None:
+            mg.SceneElement.__init__(self)
+            self.inner, self.user_data = inner, user_data
+
+        def lower(self):
+            data = self.inner.lower()
+            data["object"]["userData"] = self.user_data
+            return data
+
+    return SharedMesh, Sprite, Tagged
+
+
+def _label_png(text: str) -> bytes:
+    """Dark bold text on a light, outlined plate (512 x 128 px, 4:1 like the label)."""
+    from matplotlib import font_manager
+    from PIL import Image, ImageDraw, ImageFont
+
+    W, H = 512, 128
+    img = Image.new("RGBA", (W, H), (0, 0, 0, 0))
+    draw = ImageDraw.Draw(img)
+    draw.rounded_rectangle([3, 3, W - 4, H - 4], radius=30, fill=(255, 255, 255, 240),
+                           outline=(25, 25, 25, 255), width=6)
+    path = font_manager.findfont(font_manager.FontProperties(family="DejaVu Sans",
+                                                             weight="bold"))
+    size = 76
+    font = ImageFont.truetype(path, size)
+    while size > 20 and draw.textlength(text, font=font) > W - 48:
+        size -= 4
+        font = ImageFont.truetype(path, size)
+    draw.text((W / 2, H / 2), text, fill=(15, 15, 15, 255), font=font, anchor="mm")
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", transparent=True)
+    img.save(buf, format="PNG", optimize=True)
     return buf.getvalue()
 
 
-def _compact_meshes(root, viz, color) -> None:
-    """Resend mesh visuals as binary triangle meshes (float32 vertices, uint32 faces).
+class _SetAnimation:
+    """meshcat's set_animation with each track's times and values as float32 arrays (what
+    three.js's AnimationClip.parse reads), instead of one {time, value} map per key."""
 
-    pinocchio's loader embeds COLLADA files as XML text, several MB per link, once per
-    arm and per ghost; binary triangles are 3-4x smaller. Meshes with a non-unit scale keep
-    pinocchio's form (it applies the scale in every transform).
-    """
-    import meshcat.geometry as mg
+    def __init__(self, clips: list[tuple[str, np.ndarray, np.ndarray]], fps: float) -> None:
+        self.clips, self.fps = clips, fps
 
-    try:
-        import trimesh
-    except ImportError:  # pragma: no cover - trimesh comes with yourdfpy
-        return
-    for obj in viz.visual_model.geometryObjects:
-        path = getattr(obj, "meshPath", "")
-        if not path or not Path(path).is_file() or not np.allclose(obj.meshScale, 1.0):
-            continue
-        try:
-            mesh = trimesh.load(path, force="mesh")
-        except Exception:
-            continue
-        if len(mesh.faces) == 0:
-            continue
-        rgba = color if color is not None else list(map(float, obj.meshColor))
-        r, g, b = (int(255 * min(max(c, 0.0), 1.0)) for c in rgba[:3])
-        material = mg.MeshLambertMaterial(color=(r << 16) + (g << 8) + b, opacity=rgba[3],
-                                          transparent=rgba[3] < 1.0)
-        root[viz.getViewerNodeName(obj, pin.GeometryType.VISUAL)].set_object(
-            mg.TriangularMeshGeometry(np.asarray(mesh.vertices, dtype=np.float32),
-                                      np.asarray(mesh.faces, dtype=np.uint32)), material)
+    def lower(self) -> dict:
+        anims = []
+        for path, pos, quat in self.clips:
+            times = np.arange(len(pos), dtype=np.float32)  # in frames (three.js: / fps)
+            anims.append({"path": path, "clip": {"fps": float(self.fps), "name": "default",
+                                                 "tracks": [
+                {"name": ".position", "type": "vector3", "times": _typed(times),
+                 "values": _typed(pos)},
+                {"name": ".quaternion", "type": "quaternion", "times": _typed(times),
+                 "values": _typed(quat)}]}})
+        return {"type": "set_animation", "path": "", "animations": anims,
+                "options": {"play": False, "repetitions": 1}}
 
 
 class SceneBuilder:
     """Puts the arms, ghosts and labels of a recording into a meshcat visualizer."""
 
     def __init__(self, vis, rec: Recording) -> None:
+        SharedMesh, Sprite, Tagged = _object_classes()
         import meshcat.geometry as mg
-        from pinocchio.visualize import MeshcatVisualizer
 
         self.vis, self.rec = vis, rec
-        self.viz: list[tuple[int, object, object]] = []  # (column, arm viz, ghost viz)
+        self.samples = np.zeros(0, dtype=int)
+        sent: set[str] = set()
         root = vis["cdl"]
+        self._data = [(arm.model.createData(), pin.GeometryData(arm.visual_model))
+                      for arm in rec.arms]
         for k, arm in enumerate(rec.arms):
-            pair = []
-            for prefix, color in (("agent", None), ("ghost", GHOST_COLOR)):
-                # No collision geometry: it would be embedded (hidden) a second time.
-                viz = MeshcatVisualizer(arm.model, pin.GeometryModel(), arm.visual_model)
-                viz.initViewer(viewer=root)
-                viz.loadViewerModel(rootNodeName=f"{prefix}_{arm.agent}", visual_color=color)
-                _compact_meshes(root, viz, color)
-                root[f"{prefix}_{arm.agent}"].set_transform(base_offset(rec, k))
-                pair.append(viz)
-            self.viz.append((k, pair[0], pair[1]))
-            png = mg.PngImage(_label_png(f"agent {arm.agent}"))
-            label = mg.Mesh(mg.Box([0.6, 0.001, 0.15]),
-                            mg.MeshBasicMaterial(map=mg.ImageTexture(png), transparent=True))
-            T = base_offset(rec, k)
-            T[2, 3] = -0.2
-            root[f"label_{arm.agent}"].set_object(label)
-            root[f"label_{arm.agent}"].set_transform(T)
-        # Look at the row of arms from -y (the planar arms move in the x-z plane); the orbit
-        # controls turn about the origin, where the row is centred.
-        width = rec.spacing * len(rec.arms)
-        vis["/Cameras/default/rotated/<object>"].set_property(
-            "position", [0.0, 0.15 * width, 0.45 * width])
+            for prefix, ghost in (("agent", False), ("ghost", True)):
+                node = root[f"{prefix}_{arm.agent}"]
+                for v in arm.visuals:
+                    material = _material(v.color, ghost)
+                    if v.mesh is not None:
+                        obj = SharedMesh(v.mesh, material, v.mesh.key not in sent)
+                        sent.add(v.mesh.key)
+                    else:
+                        obj = mg.Mesh(v.shape, material)
+                    if ghost:
+                        obj = Tagged(obj, {"cdl_inflate": GHOST_INFLATE * rec.spacing})
+                    node["visuals"][v.name].set_object(obj)
+                node.set_transform(base_offset(rec, k))
+            centre, w, h = rec.labels[k]
+            label = root[f"label_{arm.agent}"]
+            label.set_object(Sprite(_label_png(f"agent {arm.agent}"), w, h))
+            T = np.eye(4)
+            T[:3, 3] = centre
+            label.set_transform(T)
+        if len(rec.q):
+            self.show(0, moving_only=False)
+        vis["/Axes"].set_property("visible", False)  # meshcat's axes would cross the middle arm
+        self._camera()
 
-    def show(self, sample: int) -> None:
+    def _camera(self) -> None:
+        """The default camera on the row (a fallback position for REFERENCE_ASPECT; the page
+        refits it for its own aspect from ``camera.cdl_fit``)."""
+        if not self.rec.arms:
+            return
+        fit = camera_fit(self.rec)
+        cam = self.vis["/Cameras/default/rotated/<object>"]
+        cam.set_property("fov", CAMERA_FOV)
+        cam.set_property("position", camera_position(fit, REFERENCE_ASPECT)[0].tolist())
+        cam.set_property("cdl_fit", fit)  # meshcat lower-cases property names
+
+    def _placements(self, k: int, theta: np.ndarray):
+        arm = self.rec.arms[k]
+        data, gdata = self._data[k]
+        pin.forwardKinematics(arm.model, data, configuration(arm.model, theta))
+        pin.updateGeometryPlacements(arm.model, data, arm.visual_model, gdata)
+        return gdata.oMg
+
+    def show(self, sample: int, moving_only: bool = True) -> None:
         """Pose every arm and ghost at record ``sample``."""
-        self.show_state(self.rec.q[sample], self.rec.q_leader[sample])
+        self.show_state(self.rec.q[sample], self.rec.q_leader[sample], moving_only)
 
-    def show_state(self, q: np.ndarray, q_ref: np.ndarray) -> None:
+    def show_state(self, q: np.ndarray, q_ref: np.ndarray, moving_only: bool = True) -> None:
         """Pose every arm at q (N, n) and its ghost at the reference q_ref (n,)."""
-        for (_, arm_viz, ghost_viz), arm in zip(self.viz, self.rec.arms, strict=True):
-            arm_viz.display(configuration(arm.model, q[arm.agent - 1]))
-            ghost_viz.display(configuration(arm.model, q_ref))
+        root = self.vis["cdl"]
+        for k, arm in enumerate(self.rec.arms):
+            for prefix, theta in (("agent", q[arm.agent - 1]), ("ghost", q_ref)):
+                oMg = self._placements(k, theta)
+                for v in arm.visuals:
+                    if v.parent_joint or not moving_only:
+                        root[f"{prefix}_{arm.agent}"]["visuals"][v.name].set_transform(
+                            oMg[v.index].homogeneous)
 
     def animate(self, start: float, end: float, fps: float, rate: float | None = None) -> float:
         """Keyframes at ``fps`` over [start, end], played at ``rate`` frames per second
         (default ``fps``: real time); returns the clip's duration [s]."""
-        from meshcat.animation import Animation
-
         t = self.rec.t
         lo = int(np.searchsorted(t, start - 1e-9))
         hi = int(np.searchsorted(t, end + 1e-9, side="right"))
@@ -250,31 +632,31 @@ class SceneBuilder:
                                     f"records (the run spans {t[0]:g}..{t[-1]:g} s)")
         times = np.arange(t[lo], t[hi - 1] + 1e-9, 1.0 / fps)
         samples = np.unique(np.clip(np.searchsorted(t, times - 1e-9), lo, hi - 1))
-        anim = Animation(default_framerate=fps if rate is None else rate)
-        for frame, sample in enumerate(samples):
-            with anim.at_frame(self.vis, frame) as f:
-                self._record_frame(f, sample)
-        self.vis.set_animation(anim, play=False, repetitions=1)
+        root = self.vis["cdl"]
+        clips = []
+        for k, arm in enumerate(self.rec.arms):
+            moving = [v for v in arm.visuals if v.parent_joint > 0]
+            for prefix, series in (("agent", self.rec.q[samples, arm.agent - 1]),
+                                   ("ghost", self.rec.q_leader[samples])):
+                pos = np.zeros((len(moving), len(samples), 3))
+                quat = np.zeros((len(moving), len(samples), 4))
+                for f, theta in enumerate(series):
+                    oMg = self._placements(k, theta)
+                    for j, v in enumerate(moving):
+                        M = oMg[v.index]
+                        pos[j, f] = M.translation
+                        quat[j, f] = pin.Quaternion(M.rotation).coeffs()  # x, y, z, w
+                # the same rotation either way: keep consecutive keys on one side
+                flip = np.cumprod(np.where(np.sum(quat[:, 1:] * quat[:, :-1], axis=2) < 0,
+                                           -1.0, 1.0), axis=1)
+                quat[:, 1:] *= flip[..., None]
+                for j, v in enumerate(moving):
+                    path = root[f"{prefix}_{arm.agent}"]["visuals"][v.name].path.lower()
+                    clips.append((path, pos[j], quat[j]))
+        self.vis.window.send(_SetAnimation(clips, fps if rate is None else rate))
         self.samples = samples
         self.anim_fps = fps
         return (len(samples) - 1) / (fps if rate is None else rate)
-
-    def _record_frame(self, frame, sample: int) -> None:
-        """Keyframe the world pose of every moving visual of every arm and ghost."""
-        root = frame["cdl"]
-        for (_, arm_viz, ghost_viz), arm in zip(self.viz, self.rec.arms, strict=True):
-            for viz, q in ((arm_viz, self.rec.q[sample, arm.agent - 1]),
-                           (ghost_viz, self.rec.q_leader[sample])):
-                pin.forwardKinematics(viz.model, viz.data, configuration(arm.model, q))
-                pin.updateGeometryPlacements(viz.model, viz.data, viz.visual_model,
-                                             viz.visual_data)
-                for k, obj in enumerate(viz.visual_model.geometryObjects):
-                    if obj.parentJoint == 0:
-                        continue  # fixed to the base: no keyframes needed
-                    node = root[viz.getViewerNodeName(obj, pin.GeometryType.VISUAL)]
-                    node.set_transform(viz.visual_data.oMg[k].homogeneous)
-                    if not np.allclose(obj.meshScale, 1.0):
-                        node.set_property("scale", "vector3", list(map(float, obj.meshScale)))
 
 
 # --- self-contained HTML without a server ---------------------------------------------------
@@ -308,32 +690,46 @@ class RecordingWindow:
         elif kind == "delete":
             raise NotImplementedError("delete is not recorded")
 
-    def static_html(self) -> str:
+    def static_html(self, speed: float = 1.0) -> str:
         from meshcat.servers.tree import walk
-        from meshcat.servers.zmqserver import VIEWER_ROOT, create_command
+        from meshcat.servers.zmqserver import VIEWER_ROOT
 
-        commands = ""
+        blobs = []
         for node in walk(self.tree):
-            for blob in ([node.object] if node.object is not None else []) + node.properties + \
-                    [b for b in (node.transform, node.animation) if b is not None]:
-                commands += create_command(blob)
+            blobs += ([node.object] if node.object is not None else []) + node.properties + \
+                [b for b in (node.transform, node.animation) if b is not None]
+        commands = ",\n".join(f'"{base64.b64encode(b).decode("ascii")}"' for b in blobs)
         js = Path(VIEWER_ROOT, "main.min.js").read_text()
-        return _HTML.format(mainminjs=js, commands=commands)
+        return _HTML.format(mainminjs=js, commands=commands, speed=repr(float(speed)),
+                            **page_parts())
 
 
 _HTML = """<!DOCTYPE html>
 <html>
-<head><meta charset="utf-8"><title>cdl-el playback</title></head>
+<head><meta charset="utf-8"><title>cdl-el playback</title>
+<style>{css}</style></head>
 <body>
 <div id="meshcat-pane"></div>
+{legend}
 <script>
 {mainminjs}
 </script>
 <script>
 var viewer = new MeshCat.Viewer(document.getElementById("meshcat-pane"));
-{commands}
+{script}
 </script>
-<style>body {{margin: 0;}} #meshcat-pane {{width: 100vw; height: 100vh; overflow: hidden;}}</style>
+<script>
+(function () {{
+  var commands = [
+{commands}];
+  for (var i = 0; i < commands.length; i++) {{
+    var text = atob(commands[i]), bytes = new Uint8Array(text.length);
+    for (var j = 0; j < text.length; j++) bytes[j] = text.charCodeAt(j);
+    viewer.handle_command_bytearray(bytes);
+  }}
+  viewer.animator.mixer.timeScale = {speed};
+}})();
+</script>
 </body>
 </html>
 """
@@ -353,11 +749,7 @@ def export_html(run_dir: str | Path, out: str | Path, agents: list[int] | None =
     t1 = rec.t[-1] if end is None else end
     duration = scene.animate(t0, t1, fps)
     scene.show(int(scene.samples[0]))
-    html = window.static_html()
-    if speed != 1.0:
-        html = html.replace("</script>\n<style>",
-                            f"viewer.animator.mixer.timeScale = {float(speed)!r};\n"
-                            "</script>\n<style>", 1)
+    html = window.static_html(speed)
     out = Path(out)
     tmp = out.with_name(out.name + ".partial")
     tmp.write_text(html)
@@ -394,6 +786,7 @@ class MeshcatServer:
                 raise CdlError(m.group(1).strip())
         self._drain = threading.Thread(target=self._drain_output, daemon=True)
         self._drain.start()
+        atexit.register(self.close)  # the server runs in its own session: stop it with us
 
     def _drain_output(self) -> None:
         for _ in iter(self.proc.stdout.readline, b""):
@@ -419,6 +812,8 @@ def serve(run_dir: str | Path, agents: list[int] | None = None, start: float | N
     """Start a server, print its URL, load the animation, and wait until interrupted."""
     rec = load_recording(run_dir, agents)
     server = MeshcatServer(port)
+    # A terminated `cdl-el play` stops its server too (SIGTERM would skip the finally).
+    previous = signal.signal(signal.SIGTERM, _exit_on_sigterm)
     try:
         vis = server.visualizer()
         scene = SceneBuilder(vis, rec)
@@ -436,4 +831,9 @@ def serve(run_dir: str | Path, agents: list[int] | None = None, start: float | N
         pass
     finally:
         server.close()
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _exit_on_sigterm(signum, frame) -> None:
+    raise SystemExit(128 + signum)
 
