@@ -22,6 +22,7 @@ from cdl_el.errors import ConfigError
 from cdl_el.events import event_steps
 from cdl_el.graph import Graph, default_edges
 from cdl_el.leader import Leader, default_harmonics, periodic_leader
+from cdl_el.learner.features import pack_z
 from cdl_el.learner.gains import Gains
 from cdl_el.learner.rbf import LatticeRBF, TrajectoryRBF
 from cdl_el.simulation.closed_loop import ClosedLoop
@@ -314,13 +315,13 @@ def _orbit(leader: Leader, samples: int = 720) -> tuple[NDArray, NDArray, NDArra
     return leader.reference(leader.state(np.linspace(0.0, T, samples)))
 
 
-def _orbit_Z(leader: Leader, samples: int = 720) -> NDArray:
-    """(samples, 2n) leader (q, dq) over one slowest period (or 20 s if not periodic)."""
-    q, dq, _ = _orbit(leader, samples)
-    return np.concatenate([q, dq], axis=1)
+def _pack_orbit(orbit: tuple[NDArray, NDArray, NDArray]) -> NDArray:
+    """(samples, 2n) network inputs Z = (q, dq) of the orbit."""
+    return pack_z(orbit[0], orbit[1])
 
 
-def _network(cfg: dict[str, Any], leader: Leader, n: int) -> LatticeRBF | TrajectoryRBF:
+def _network(cfg: dict[str, Any], orbit: tuple[NDArray, NDArray, NDArray],
+             n: int) -> LatticeRBF | TrajectoryRBF:
     nc = cfg["network"]
     dim = 2 * n
     kind = nc["type"]
@@ -329,7 +330,7 @@ def _network(cfg: dict[str, Any], leader: Leader, n: int) -> LatticeRBF | Trajec
         # 2 DOF); beyond, centres along the path.
         kind = "lattice" if nc["nodes"] ** dim <= nc["max_neurons"] else "trajectory"
         nc["type"] = kind
-    Z = _orbit_Z(leader)
+    Z = _pack_orbit(orbit)
     if nc["spacing"] == AUTO:
         nc["spacing"] = design.SPACING
     if nc["width"] == AUTO:
@@ -361,14 +362,15 @@ def _network(cfg: dict[str, Any], leader: Leader, n: int) -> LatticeRBF | Trajec
 
 
 def _resolve_gains(cfg: dict[str, Any], nominal: list[Robot], leader: Leader,
+                   orbit: tuple[NDArray, NDArray, NDArray],
                    network: LatticeRBF | TrajectoryRBF, n: int) -> Gains:
     """Layer-1 and layer-2 gains: explicit values win, "auto" ones are designed from the
     nominal arms (:mod:`cdl_el.design`); the resolved values are written back into cfg."""
     c, sim = cfg["controller"], cfg["simulation"]
     auto = {k for k in ("K", "lambda", "Gamma", "sigma") if c[k] == AUTO}
     if sim["dt"] == AUTO or auto:
-        Z = _orbit_Z(leader)
-        K, dt, _ = design.design_feedback(nominal, _orbit(leader), 1.0 / sim["record_rate"])
+        Z = _pack_orbit(orbit)
+        K, dt, _ = design.design_feedback(nominal, orbit, 1.0 / sim["record_rate"])
         if c["K"] == AUTO:
             c["K"] = _rounded(K)
         if sim["dt"] == AUTO:
@@ -422,8 +424,9 @@ def build(cfg: dict[str, Any]) -> Scenario:
     if cfg["graph"]["edges"] is None:
         cfg["graph"]["edges"] = [list(e) for e in default_edges(N)]
     graph = Graph(N, cfg["graph"]["edges"])
-    network = _network(cfg, leader, n)
-    gains = _resolve_gains(cfg, nominal, leader, network, n)
+    orbit = _orbit(leader)  # the leader's reference over a period, for every design step
+    network = _network(cfg, orbit, n)
+    gains = _resolve_gains(cfg, nominal, leader, orbit, network, n)
     q_start = leader.reference(leader.chi0)[0]
     q0 = _per_agent("initial.q", cfg["initial"]["q"], N, n, default=q_start)
     dq0 = _per_agent("initial.dq", cfg["initial"]["dq"], N, n)
@@ -435,7 +438,7 @@ def build(cfg: dict[str, Any]) -> Scenario:
     cfg["learning"]["window"] = list(window)
     record_every = int(round(1.0 / (sim["record_rate"] * sim["dt"])))
     _check_memory(N, n, network, graph, duration, sim["dt"], record_every)
-    _check_step_size(plant, gains.K, q0, sim["dt"], _orbit_Z(leader)[:, :n], nominal,
+    _check_step_size(plant, gains.K, q0, sim["dt"], orbit[0], nominal,
                      1.0 / sim["record_rate"], duration)
     return Scenario(cfg, robots, plant, leader, graph, network, gains, q0, dq0, window,
                     record_every)
