@@ -49,6 +49,7 @@ import pinocchio as pin
 from numpy.typing import NDArray
 
 from cdl_el.errors import RobotError
+from cdl_el.world.plant import symmetric
 from cdl_el.world.robots import Robot
 
 #: Closed-loop bandwidth of the filtered error, K_j / M_jj [1/s].
@@ -110,9 +111,8 @@ def mass_matrices(robot: Robot, q: NDArray) -> NDArray:
     data = model.createData()
     out = np.empty((len(q), robot.dof, robot.dof))
     for k, qk in enumerate(q):
-        M = pin.crba(model, data, robot.configuration(qk))
-        out[k] = np.triu(M) + np.triu(M, 1).T
-    return out
+        out[k] = pin.crba(model, data, robot.configuration(qk))
+    return symmetric(out)
 
 
 def feedback_rate(K: NDArray, M_inv: NDArray) -> float:
@@ -280,18 +280,17 @@ def design_lambda() -> float:
     return float(min(LAMBDA, BANDWIDTH / 10.0))
 
 
-def leader_amplitude(robot: Robot, nominal: NDArray, amplitude: NDArray, frequency: float,
+def leader_amplitude(robot: Robot, amplitude: NDArray, frequency: float,
                      harmonics: NDArray) -> NDArray:
-    """Per-joint leader amplitudes [rad] that respect the joint limits and speed limits.
+    """Per-joint leader amplitudes [rad] that respect the URDF's speed limits.
 
     ``amplitude`` holds the amplitudes after the per-harmonic division (joint j moves as
-    ``a_j sin(h_j omega t + phi_j)``, speed ``a_j h_j omega``). They are clipped to 80 % of
-    the room between the nominal pose and the nearest position limit, and to
-    :data:`VELOCITY_FRACTION` of the URDF velocity limit (where the URDF gives one).
+    ``a_j sin(h_j omega t + phi_j)``, speed ``a_j h_j omega``), already inside the position
+    limits (the scenario clips every leader to 80 % of the room around its nominal pose);
+    they are clipped to :data:`VELOCITY_FRACTION` of the velocity limit, where the URDF
+    gives one.
     """
-    lo, hi = robot.angle_limits()
-    room = np.minimum(nominal - lo, hi - nominal)
-    a = np.minimum(amplitude, 0.8 * room)
+    a = np.asarray(amplitude, dtype=float)
     vmax = velocity_limits(robot)
     speed_cap = VELOCITY_FRACTION * vmax / (np.asarray(harmonics, dtype=float) * frequency)
     return np.where(np.isfinite(speed_cap), np.minimum(a, speed_cap), a)

@@ -291,11 +291,9 @@ def _leader(cfg: dict[str, Any], robot: Robot, ready: tuple[float, ...] | None,
         raise ConfigError("leader.nominal", f"joint {bad + 1} ({robot.joint_names[bad]}) is "
                                             f"at or beyond its limits [{lo[bad]:g}, "
                                             f"{hi[bad]:g}]")
-    if auto_amplitude:  # inside the position limits and below half the speed limits
-        amplitude = design.leader_amplitude(robot, nominal, amplitude, lc["frequency"],
-                                            harmonics)
-    else:
-        amplitude = np.minimum(amplitude, 0.8 * room)  # stay inside the joint limits
+    amplitude = np.minimum(amplitude, 0.8 * room)  # stay inside the joint limits
+    if auto_amplitude:  # and below half the URDF's speed limits
+        amplitude = design.leader_amplitude(robot, amplitude, lc["frequency"], harmonics)
     A0, chi0 = periodic_leader(nominal, amplitude, lc["frequency"], harmonics, phase)
     lc["nominal"], lc["amplitude"] = nominal.tolist(), amplitude.tolist()
     lc["harmonics"] = [int(h) for h in harmonics]

@@ -53,7 +53,7 @@ def _prefixed(model: pin.Model, prefix: str) -> pin.Model:
     return model
 
 
-def _symmetric(M: NDArray) -> NDArray:
+def symmetric(M: NDArray) -> NDArray:
     """The full mass matrix from CRBA's output, which fills only the upper triangle
     (a single (nv, nv) matrix or a stack of them)."""
     return np.triu(M) + np.swapaxes(np.triu(M, 1), -1, -2)
@@ -165,7 +165,7 @@ class Plant:
 
     def mass_matrix(self, agent: int, q: NDArray) -> NDArray:
         """M_i(q) (n, n), symmetrised (CRBA fills only the upper triangle); agent is 0-based."""
-        return _symmetric(pin.crba(self.models[agent], self.datas[agent],
+        return symmetric(pin.crba(self.models[agent], self.datas[agent],
                                    self._config(agent, q)))
 
     def coriolis_matrix(self, agent: int, q: NDArray, dq: NDArray) -> NDArray:
@@ -206,7 +206,7 @@ class Plant:
                     C[k] = pin.computeCoriolisMatrix(m, d, qg, flat[1][t0 + k, lo:hi])
                     g[k] = pin.computeGeneralizedGravity(m, d, qg)
                 out[t0:t1, lo:hi] = (
-                    (_symmetric(M) @ flat[3][t0:t1, lo:hi, None])[..., 0]
+                    (symmetric(M) @ flat[3][t0:t1, lo:hi, None])[..., 0]
                     + (C @ flat[2][t0:t1, lo:hi, None])[..., 0] + g)
         return out.reshape(shape)
 
