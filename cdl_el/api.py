@@ -37,7 +37,7 @@ if TYPE_CHECKING:
     from cdl_el.scenario import Scenario
 
 #: Options that choose the arm (the CLI's --urdf, --robot, ...).
-ARM_OPTIONS = ("urdf", "robot", "agents", "heterogeneity", "seed", "chain")
+ARM_OPTIONS = ("urdf", "robot", "agents", "heterogeneity", "seed", "chain", "environment")
 
 
 @dataclass(frozen=True)
@@ -54,6 +54,7 @@ class RunOptions:
         reuse: A run directory whose learned models are reused with frozen weights.
         controller: ``"adaptive"`` or ``"pd"`` (the PD-only baseline).
         urdf, robot, agents, heterogeneity, seed, chain: the arm options.
+        environment: "air", "space" or "underwater" (``environment.preset``).
         figures: Write ``figures/``.
     """
 
@@ -69,6 +70,7 @@ class RunOptions:
     heterogeneity: float | None = None
     seed: int | None = None
     chain: str | None = None
+    environment: str | None = None
     figures: bool = True
 
 
@@ -163,7 +165,7 @@ def run(config: str | Path | None = None, *, duration: float | None = None,
         quiet: No progress bar and no summary on the console.
         figures: Write ``figures/``.
         **arm_options: ``urdf``, ``robot``, ``agents``, ``heterogeneity``, ``seed``,
-            ``chain``: as the CLI's options of the same names.
+            ``chain``, ``environment``: as the CLI's options of the same names.
 
     Raises:
         CdlError: bad input (its subclasses name the problem), before any work is done.
@@ -267,7 +269,7 @@ def execute(options: RunOptions, scenario: Scenario | None = None, *,
     res = loop.run(duration, sim["dt"], scn.record_every, scn.window, sim["divergence_bound"],
                    progress=None if progress is None else (lambda t: progress(t, duration)),
                    should_stop=should_stop, monitor=monitor, timeline=scn.timeline(),
-                   leakage_off_at=scn.window[0] if best else None)
+                   leakage_off_at=scn.window[0] if best else None, noise=scn.sensor_noise())
     if progress is not None and res.status != "completed":
         progress(duration, duration)  # the end, for a progress bar to close
     ev = evaluate(scn, res, mode)
@@ -348,6 +350,12 @@ def _apply_options(raw: dict[str, Any], options: RunOptions) -> None:
         robots["chain"] = options.chain
     if options.seed is not None:
         raw.setdefault("simulation", {})["seed"] = options.seed
+    if options.environment is not None:
+        if options.environment not in config_mod.ENVIRONMENT_PRESETS:
+            raise ConfigError("--environment", f"must be one of "
+                                               f"{', '.join(config_mod.ENVIRONMENT_PRESETS)}; "
+                                               f"got {options.environment!r}")
+        raw.setdefault("environment", {})["preset"] = options.environment
     if options.urdf is not None or options.robot is not None:
         robots.pop("urdf", None)
         robots.pop("name", None)

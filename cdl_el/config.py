@@ -38,6 +38,11 @@ AUTO = "auto"
 #: everything it moves are locked by default (``robots.lock_pattern``).
 DEFAULT_LOCK_PATTERN = r"(finger|gripper|hand|knuckle|thumb|palm|jaw)"
 
+#: The worlds of SPEC section 7 (``environment.preset``, ``--environment``).
+ENVIRONMENT_PRESETS = ("air", "space", "underwater")
+#: Keys of the ``environment`` table that only the fluid uses.
+FLUID_KEYS = ("fluid_density", "surface", "link_density", "drag_coefficient")
+
 # --- value checkers -----------------------------------------------------------------------
 Checker = Callable[[str, Any], Any]
 
@@ -75,6 +80,15 @@ def integer(lo: int | None = None) -> Checker:
         if lo is not None and v < lo:
             raise ConfigError(key, f"must be >= {lo}, got {v}")
         return int(v)
+
+    return check
+
+
+def boolean() -> Checker:
+    def check(key: str, v: Any) -> bool:
+        if not isinstance(v, bool):
+            raise ConfigError(key, f"must be true or false, got {v!r}")
+        return v
 
     return check
 
@@ -274,6 +288,10 @@ SCHEMA: dict[str, dict[str, tuple[Checker, Any]]] = {
         "Gamma": (or_literal(real_or_list(0.0, strict_lo=True), AUTO), AUTO),
         "sigma": (or_literal(real_or_list(0.0), AUTO), AUTO),
         "reference_velocity": (string(("estimator_derivative", "xhat2")), "estimator_derivative"),
+        # The actuators' largest |tau| [N m]: "urdf" (each joint's effort limit), a number
+        # or one per joint, or "none"; the plant clips, the learner is not told.
+        "torque_limit": (or_literal(real_or_list(0.0, strict_lo=True), "none", "urdf"),
+                         "none"),
     },
     "network": {
         "type": (string(("auto", "lattice", "trajectory")), "auto"),
@@ -302,6 +320,16 @@ SCHEMA: dict[str, dict[str, tuple[Checker, Any]]] = {
     "learning": {
         "window": (window(), "last_third"),
         "consolidation": (string(("best", "mean")), "best"),
+    },
+    "environment": {  # SPEC section 7; the plant only
+        "preset": (string(ENVIRONMENT_PRESETS), "air"),
+        "fluid_density": (real(0.0, strict_lo=True), 1000.0),  # [kg/m^3]
+        "surface": (or_literal(real(), "none"), "none"),  # free-surface height z [m]
+        "link_density": (real(0.0, strict_lo=True), 2700.0),  # [kg/m^3]
+        "drag_coefficient": (real(0.0), 1.0),
+        "joint_friction": (boolean(), False),
+        "noise_q": (real(0.0), 0.0),  # [rad], standard deviation
+        "noise_dq": (real(0.0), 0.0),  # [rad/s]
     },
     "metrics": {
         "settling_threshold": (real(0.0, strict_lo=True), 1e-3),
@@ -365,6 +393,16 @@ def validate(raw: Mapping[str, Any], base_dir: Path | None = None) -> dict[str, 
             else:
                 resolved[key] = copy.deepcopy(default)
         out[section] = resolved
+    # A fluid parameter set (to other than its default) outside the water is a mistake; a
+    # resolved config, which lists every default, reads back.
+    env_given = raw.get("environment", {})
+    fluid_given = [k for k in FLUID_KEYS
+                   if k in env_given and out["environment"][k] != SCHEMA["environment"][k][1]]
+    if fluid_given and out["environment"]["preset"] != "underwater":
+        raise ConfigError(f"environment.{fluid_given[0]}", "acts only under water; add "
+                                                           "--environment underwater (or "
+                                                           "environment.preset = "
+                                                           "\"underwater\")")
     if out["learning"]["window"] == "last_third":
         out["learning"]["window"] = None
     base = Path(base_dir) if base_dir is not None else Path.cwd()

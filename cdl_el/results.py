@@ -96,6 +96,12 @@ def _leader_states(leader, t: NDArray) -> NDArray:
     return leader.state(t)
 
 
+def _has_environment_term(scn: Scenario) -> bool:
+    """The world adds something to the arm's air dynamics (space, water, friction)."""
+    env = scn.environment
+    return env.preset != "air" or env.joint_friction
+
+
 def _true_H_over_timeline(scn: Scenario, res: SimulationResult) -> NDArray:
     """H_true (T, N, n) of every record with the plant as it was at that record: the
     timeline is replayed epoch by epoch (the plant is left as at the last record)."""
@@ -160,9 +166,17 @@ def evaluate(scn: Scenario, res: SimulationResult, mode: str) -> Evaluation:
         # The saved model against the plant as it was at the end of its learning window.
         scn.world_at(float(t_orbit[-1]) if len(t_orbit) else 0.0)
         H_rnea = np.stack([plant.inverse_dynamics(i, qo, dqo, ddqo) for i in range(scn.N)], 1)
+        H_air = None
+        if _has_environment_term(scn):
+            # The same arms in air: what the learner would have learned had it modelled
+            # the arm and not its world.
+            H_air = np.stack([plant.inverse_dynamics(i, qo, dqo, ddqo, environment=False)
+                              for i in range(scn.N)], 1)
         scn.world_at(float(res.t[-1]) if len(res.t) else 0.0)
         H_hat = np.stack([m.predict(qo, dqo) for m in models], 1)
         orbit = {"t": t_orbit, "H_rnea": H_rnea, "H_hat": H_hat}
+        if H_air is not None:
+            orbit["H_air"] = H_air
 
     agents = []
     for i in range(scn.N):
@@ -194,6 +208,16 @@ def evaluate(scn: Scenario, res: SimulationResult, mode: str) -> Evaluation:
             loaded = [r for r, rms in zip(entry["learned_H_relative_rms"], entry["torque_rms"],
                                           strict=True) if rms > LOADED_JOINT_RMS]
             entry["learned_H_worst_loaded_joint"] = max(loaded) if loaded else None
+            if "H_air" in orbit:
+                Ha = orbit["H_air"][:, i]
+                entry["learned_H_vs_air_vector_relative_rms"] = float(
+                    np.sqrt(np.sum((Hh - Ha) ** 2) / np.sum(Ha**2)))
+                entry["learned_H_vs_air_relative_rms"] = relative_rms(Hh, Ha).tolist()
+        if plant.torque_limit is not None and len(res.t):
+            # Fraction of the records at which the command exceeded the actuator's limit
+            # (the plant received the clipped torque).
+            entry["torque_saturation_fraction"] = np.mean(
+                np.abs(res.tau[:, i]) > plant.torque_limit[i], axis=0).tolist()
         agents.append(entry)
 
     def worst(key: str) -> float | None:
@@ -227,9 +251,17 @@ def evaluate(scn: Scenario, res: SimulationResult, mode: str) -> Evaluation:
                 max(max(a["learned_H_relative_rms"]) for a in agents) if orbit else None),
             "transient": transient,
             "tail_duration": tail_len,
+            "learned_H_vs_air_vector_relative_rms_min": (
+                min(a["learned_H_vs_air_vector_relative_rms"] for a in agents)
+                if "H_air" in orbit else None),
+            "torque_saturation_fraction_max": (
+                max(max(a["torque_saturation_fraction"]) for a in agents)
+                if agents and "torque_saturation_fraction" in agents[0] else None),
         },
         "events": [{**e, "t_applied": t} for e, t in zip(scn.events, scn.event_times(),
                                                             strict=True)],
+        "environment": {**scn.environment.describe(),
+                        "torque_limit": cfg["controller"]["torque_limit"]},
         "consolidation": method,
         "window": list(res.window),
         "window_samples": res.window_samples,

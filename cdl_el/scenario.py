@@ -26,6 +26,7 @@ from cdl_el.learner.features import pack_z
 from cdl_el.learner.gains import Gains
 from cdl_el.learner.rbf import LatticeRBF, TrajectoryRBF
 from cdl_el.simulation.closed_loop import ClosedLoop
+from cdl_el.world.environment import Environment, SensorNoise
 from cdl_el.world.heterogeneity import scale_urdf
 from cdl_el.world.plant import Plant
 from cdl_el.world.robots import (
@@ -95,6 +96,19 @@ class Scenario:
     @property
     def n(self) -> int:
         return self.plant.n
+
+    @property
+    def environment(self) -> Environment:
+        return self.plant.environment
+
+    def sensor_noise(self) -> SensorNoise | None:
+        """A fresh draw of the run's sensor errors (None without noise): the same sequence
+        for every run of this config and seed."""
+        env = self.environment
+        if not env.noisy:
+            return None
+        return SensorNoise(self.N, self.n, env.noise_q, env.noise_dq,
+                           self.config["simulation"]["seed"])
 
     def closed_loop(self, W0: list[np.ndarray] | np.ndarray | None = None, adapt: bool = True,
                     centers0: list[np.ndarray] | None = None) -> ClosedLoop:
@@ -401,6 +415,27 @@ def _resolve_gains(cfg: dict[str, Any], nominal: list[Robot], leader: Leader,
     )
 
 
+def _torque_limit(value: Any, robots: list[Robot]) -> NDArray | None:
+    """``controller.torque_limit`` as (N, n) [N m] (inf: unlimited), or None (off).
+
+    "urdf" takes each joint's ``<limit effort>``; a joint whose URDF gives none (0, or no
+    limit tag) stays unlimited, and if none has one the key is refused.
+    """
+    if value == "none":
+        return None
+    n = robots[0].dof
+    if value == "urdf":
+        limits = np.array([np.asarray(r.model.effortLimit, dtype=float) for r in robots])
+        limits[~(limits > 0) | ~np.isfinite(limits)] = np.inf
+        if not np.isfinite(limits).any():
+            raise ConfigError("controller.torque_limit", f"'urdf': {robots[0].name}'s URDF "
+                                                         "gives no effort limits; give them "
+                                                         "in N m, e.g. controller."
+                                                         f"torque_limit = {[50.0] * n}")
+        return limits
+    return np.tile(_per_joint("controller.torque_limit", value, n), (len(robots), 1))
+
+
 def _rounded(x: NDArray) -> list[float]:
     """Designed values to 4 significant digits: config.toml stays readable, and the run uses
     exactly what it records."""
@@ -416,7 +451,8 @@ def build(cfg: dict[str, Any]) -> Scenario:
     cfg = copy.deepcopy(cfg)
     N = cfg["robots"]["agents"]
     robots, ready, nominal = _load_robots(cfg)
-    plant = Plant(robots)
+    plant = Plant(robots, Environment.from_config(cfg["environment"]),
+                  _torque_limit(cfg["controller"]["torque_limit"], robots))
     n = plant.n
     leader = _leader(cfg, robots[0], ready[0], n)
     if cfg["graph"]["edges"] is None:

@@ -65,6 +65,9 @@ def _run_parser() -> argparse.ArgumentParser:
     p.add_argument("--heterogeneity", type=float, metavar="F",
                    help="scale each agent's link masses/inertias by factors in [1-F, 1+F] "
                         "(default: the config's, 0)")
+    p.add_argument("--environment", metavar="WORLD",
+                   help="air (default), space (g = 0) or underwater (buoyancy and drag); "
+                        "the environment.* keys refine it (SPEC section 7)")
     p.add_argument("--seed", type=int, metavar="S",
                    help="seed of every random draw (default: the config's simulation.seed, 0)")
     p.add_argument("--reuse", type=Path, metavar="RUN_DIR",
@@ -130,7 +133,8 @@ def options_from(args: argparse.Namespace) -> RunOptions:
         overrides=tuple(config_mod.parse_override(item) for item in args.overrides),
         out=args.out, reuse=args.reuse, controller=args.controller, urdf=args.urdf,
         robot=args.robot, agents=args.agents, heterogeneity=args.heterogeneity,
-        seed=args.seed, chain=args.chain, figures=not args.no_figures)
+        seed=args.seed, chain=args.chain, environment=args.environment,
+        figures=not args.no_figures)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -289,6 +293,22 @@ def summary_table(metrics: dict[str, Any]) -> str:
             f"{pct(a.get('online_H_vector_relative_rms')):>8}  "
             f"{pct(a.get('learned_H_vector_relative_rms')):>8}  "
             f"{pct(a.get('learned_H_worst_loaded_joint')):>7}  {hs}")
+    env = metrics.get("environment") or {}
+    world = [f"{k}={v}" for k, v in env.items()
+             if k != "preset" and v not in (None, False, 0, 0.0, "none")]
+    if env and (env.get("preset") != "air" or world):
+        lines.insert(1, f"environment: {env.get('preset', 'air')}"
+                     + (f" ({', '.join(world)})" if world else ""))
+    if s.get("learned_H_vs_air_vector_relative_rms_min") is not None:
+        lines.append("saved model vs the same arms in air (the learner learned the world, not "
+                     "the arm alone): " + ", ".join(
+                         f"agent {a['agent']} {pct(a['learned_H_vs_air_vector_relative_rms'])}"
+                         for a in metrics["agents"]))
+    if s.get("torque_saturation_fraction_max") is not None:
+        lines.append("torque saturated (fraction of records, per joint): " + "; ".join(
+            f"agent {a['agent']} " + " ".join(f"{100 * x:.1f}%"
+                                               for x in a["torque_saturation_fraction"])
+            for a in metrics["agents"]))
     return "\n".join(lines)
 
 

@@ -40,6 +40,8 @@ LEADER_ROWS = 2 * LEADER_BLOCK + 1
 # slots):
 #   x          the state [q | q' | chihat | Ahat | What^T (N, n, P)]
 #   k0..k3     RK4 stage derivatives of x without What; xs: the stage state without What
+#   noise      the sensors' error of this step [n_q (N n) | n_dq (N n)] (zero without noise)
+#   meas       what the controller measures at this stage: [q | q'] of xs plus noise
 #   S, S_full  features per stage (4, N, SP): a lattice's factors (SP = m nodes) or S itself
 #              (SP = P); S_full: scratch for a lattice's full features
 #   G          -Gamma_j r per stage (4, N, n); rk: rk4_weight_coefficients per joint (n, 4, 6)
@@ -49,7 +51,7 @@ LEADER_ROWS = 2 * LEADER_BLOCK + 1
 #              iw) the graph's CSR in-edges and the active neurons per agent
 #   W_sum      the running sum of What over the learning window; rec_*: the records
 _FLOAT_FIELDS = (
-    "x", "k0", "k1", "k2", "k3", "xs", "tau", "S", "S_full", "G", "rk", "e", "r", "y", "dxhat",
+    "x", "k0", "k1", "k2", "k3", "xs", "noise", "meas", "tau", "S", "S_full", "G", "rk", "e", "r", "y", "dxhat",
     "d2xhat", "z",
     "par", "K", "Gam", "A0", "chi", "grid", "inv_eta2", "inv_scale2", "centers", "in_w", "W_sum",
     "rec_q", "rec_dq", "rec_tau", "rec_e", "rec_r", "rec_H_nn", "rec_dqr", "rec_ddqr",
@@ -58,7 +60,7 @@ _FLOAT_FIELDS = (
 _INT_FIELDS = ("in_ptr", "in_src", "active")
 #: The (T, N, n) records, in field order.
 RECORDED_SIGNALS = ("q", "dq", "tau", "e", "r", "H_nn", "dqr", "ddqr", "xhat1", "W_norm")
-(F_X, F_K0, F_K1, F_K2, F_K3, F_XS, F_TAU, F_S, F_SFULL, F_G, F_RK, F_E, F_R, F_Y, F_DX, F_D2X, F_Z,
+(F_X, F_K0, F_K1, F_K2, F_K3, F_XS, F_NOISE, F_MEAS, F_TAU, F_S, F_SFULL, F_G, F_RK, F_E, F_R, F_Y, F_DX, F_D2X, F_Z,
  F_PAR, F_K, F_GAM, F_A0, F_CHI, F_GRID, F_IETA, F_ISCALE, F_CENT, F_INW, F_WSUM, F_RQ, F_RDQ,
  F_RTAU, F_RE, F_RR, F_RH, F_RDQR, F_RDDQR, F_RXH, F_RWN, F_RCHI, F_RA) = range(len(_FLOAT_FIELDS))
 J_PTR, J_SRC, J_ACT = range(len(_INT_FIELDS))
@@ -160,11 +162,22 @@ def _rhs(fw, iw, stage, step, kprev, kout):
             xs[k] = x[k]
     for k in range(N * n):
         ko[k] = xs[odq + k]
+    _measure(fw, iw, F_XS)
     for i in range(N):
         _agent(fw, iw, stage, step, kout, i)
     dxhat = _f(fw, iw, F_DX)
     for k in range(N * m):
         dxhat[k] = ko[och + k]
+
+
+@njit(cache=True)
+def _measure(fw, iw, field):
+    """meas = [q | q'] of state field ``field`` (x or xs) plus this step's sensor noise:
+    the only q, q' the controller sees (SPEC 7); the plant integrates the true state."""
+    size = 2 * iw[I_N] * iw[I_n]
+    src, noise, meas = _f(fw, iw, field), _f(fw, iw, F_NOISE), _f(fw, iw, F_MEAS)
+    for k in range(size):
+        meas[k] = src[k] + noise[k]
 
 
 @njit(cache=True, fastmath={"reassoc"}, inline="always")
@@ -182,8 +195,10 @@ def _agent(fw, iw, stage, step, kout, i):
     odq, och, oA, oW = state_offsets(N, n)
     oxs, oko = iw[I_FOFF + F_XS], iw[I_FOFF + kout]
     par = _f(fw, iw, F_PAR)
-    q = _at(fw, oxs, (N, n))
-    dq = _at(fw, oxs + odq, (N, n))
+    # The controller's q, q': measured (with the sensors' noise), not the plant's state.
+    omeas = iw[I_FOFF + F_MEAS]
+    q = _at(fw, omeas, (N, n))
+    dq = _at(fw, omeas + N * n, (N, n))
     chihat = _at(fw, oxs + och, (N, m))
     Ahat = _at(fw, oxs + oA, (N, m, m))
     W = _at(fw, iw[I_FOFF + F_X] + oW, (N, n, P))
@@ -456,9 +471,11 @@ def stage_kernel(fw, iw, acc, stage, step) -> int:
             if iw[I_ADAPT] != 0:
                 _advance_weights(fw, iw)
         if iw[I_GROW] != 0 and step % ALLOCATE_EVERY == 0:
-            ox, m = iw[I_FOFF + F_X], 2 * n
+            # Centres go where the controller sees the arm (its measured Z).
+            _measure(fw, iw, F_X)
+            om, m = iw[I_FOFF + F_MEAS], 2 * n
             centers = _at(fw, iw[I_FOFF + F_CENT], (N, iw[I_PMAX], m))
-            allocate_centres(_at(fw, ox, (N, n)), _at(fw, ox + lo, (N, n)), centers,
+            allocate_centres(_at(fw, om, (N, n)), _at(fw, om + lo, (N, n)), centers,
                              _i(iw, J_ACT), _f(fw, iw, F_ISCALE), _f(fw, iw, F_PAR)[P_SPACING2],
                              _f(fw, iw, F_Z)[:m])
         _rhs(fw, iw, 0, step, F_K3, F_K0)
@@ -527,6 +544,7 @@ def workspace_sizes(N: int, n: int, P: int, *, lattice: bool, grid_size: int, pm
     rec = n_rec * N * n
     sizes = {
         "x": oW + N * n * P, "k0": oW, "k1": oW, "k2": oW, "k3": oW, "xs": oW,
+        "noise": 2 * N * n, "meas": 2 * N * n,
         "tau": N * n, "S": 4 * N * SP, "S_full": 4 * P if lattice else 0, "G": 4 * N * n,
         "rk": n * 24, "e": N * n, "r": N * n, "y": N * n, "dxhat": N * m,
         "d2xhat": N * m, "z": N * (m + 4), "par": N_PAR, "K": n, "Gam": n, "A0": m * m,

@@ -36,6 +36,7 @@ from cdl_el.leader import Leader
 from cdl_el.learner import kernels as kn
 from cdl_el.learner.gains import Gains
 from cdl_el.learner.rbf import LatticeRBF, TrajectoryRBF
+from cdl_el.world.environment import SensorNoise
 from cdl_el.world.plant import Plant
 
 
@@ -146,6 +147,7 @@ class ClosedLoop:
         monitor: Callable[[float, NDArray, NDArray], None] | None = None,
         timeline: list[tuple[int, Callable[[], None]]] | None = None,
         leakage_off_at: float | None = None,
+        noise: SensorNoise | None = None,
     ) -> SimulationResult:
         """Integrate for ``duration`` seconds; see :class:`SimulationResult`.
 
@@ -164,6 +166,8 @@ class ClosedLoop:
             leakage_off_at: From this time on [s] the weights no longer leak (sigma = 0):
                 the learning window of the "best" consolidation (:mod:`cdl_el.learner.
                 consolidation`), where the leakage's ridge bias would remain in the model.
+            noise: The sensors' errors (drawn once per step, before its first stage); the
+                controller sees q + n_q, q' + n_dq, the plant integrates the true state.
         """
         N, n, P, m = self.N, self.n, self.P, self.m
         g, net, graph = self.gains, self.network, self.graph
@@ -185,6 +189,8 @@ class ClosedLoop:
         status, message = "completed", ""
         accel = self.plant.bind(xq, xdq, tau)  # the plant: q'' at the stage state
         kernel = kn.stage_kernel
+        noise_now = fv["noise"]
+        draw = noise.draw if noise is not None else None
         acc = np.zeros(N * n)
         block_start, block_rows = 0, 0
         started = time.perf_counter()
@@ -209,6 +215,8 @@ class ClosedLoop:
                     iw[kn.I_BLOCK] = step
                 while pending and pending[0][0] <= step:
                     pending.pop(0)[1]()
+                if draw is not None:
+                    draw(noise_now)
                 code = kernel(fw, iw, acc, 0, step)
                 if code != kn.STEPPED:
                     t = step * dt

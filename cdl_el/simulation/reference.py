@@ -19,6 +19,7 @@ from cdl_el.graph import Graph
 from cdl_el.leader import Leader
 from cdl_el.learner.gains import Gains
 from cdl_el.learner.rbf import LatticeRBF, gaussian_features
+from cdl_el.world.environment import SensorNoise
 from cdl_el.world.plant import Plant
 
 
@@ -84,11 +85,15 @@ class ReferenceResult:
 def simulate(plant: Plant, leader: Leader, graph: Graph, network: LatticeRBF, gains: Gains,
              q0: NDArray, dq0: NDArray, duration: float, dt: float = 1e-3,
              record_every: int = 10, adapt: bool = True,
-             W0: NDArray | None = None) -> ReferenceResult:
+             W0: NDArray | None = None, noise: SensorNoise | None = None,
+             chihat0: NDArray | None = None) -> ReferenceResult:
     """RK4 of the closed loop; records t, q, dq every ``record_every`` steps.
 
     ``W0`` (N, P, n) are the initial weights (default zeros); ``adapt = False`` freezes
-    them (reuse of a learned model)."""
+    them (reuse of a learned model). ``noise``: the controller sees q + n_q, q' + n_dq,
+    one draw per step held over its stages. ``chihat0``: initial estimates (default 0).
+    The environment, friction and torque limits are the plant's
+    (:meth:`~cdl_el.world.plant.Plant.acceleration_per_agent`)."""
     N, n = plant.N, plant.n
     m = 2 * n
     adjacency = graph.adjacency()
@@ -96,19 +101,24 @@ def simulate(plant: Plant, leader: Leader, graph: Graph, network: LatticeRBF, ga
     K = np.broadcast_to(np.asarray(gains.K, dtype=float), (n,))
     state = {
         "q": np.array(q0, dtype=float), "dq": np.array(dq0, dtype=float),
-        "chihat": np.zeros((N, m)), "Ahat": np.zeros((N, m, m)),
+        "chihat": np.zeros((N, m)) if chihat0 is None else np.array(chihat0, dtype=float),
+        "Ahat": np.zeros((N, m, m)),
         "W": (np.zeros((N, network.num_neurons, n)) if W0 is None
               else np.array(W0, dtype=float)),
     }
+
+    sensed = np.zeros(2 * N * n)  # this step's sensor errors
 
     def rhs(t, s):
         chi0 = leader.state(t)
         dchihat = estimator_state_rhs(s["chihat"], s["Ahat"], chi0, adjacency, gains.beta1)
         dAhat = estimator_matrix_rhs(s["Ahat"], leader.A0, adjacency, gains.beta2)
-        e = tracking_error(s["q"], s["chihat"], n)
+        q_meas = s["q"] + sensed[: N * n].reshape(N, n)
+        dq_meas = s["dq"] + sensed[N * n :].reshape(N, n)
+        e = tracking_error(q_meas, s["chihat"], n)
         dqr = reference_velocity(dchihat, s["chihat"], e, gains.lam, n, gains.use_xhat2)
-        r = filtered_error(s["dq"], dqr)
-        S = rbf_features(s["q"], s["dq"], centers, eta)
+        r = filtered_error(dq_meas, dqr)
+        S = rbf_features(q_meas, dq_meas, centers, eta)
         tau = control_torque(s["W"], S, r, K)
         dW = weight_rhs(s["W"], S, r, gains.Gamma, gains.sigma) if adapt else 0 * s["W"]
         ddq = plant_acceleration(plant, s["q"], s["dq"], tau)
@@ -128,6 +138,8 @@ def simulate(plant: Plant, leader: Leader, graph: Graph, network: LatticeRBF, ga
             dqs.append(state["dq"].copy())
         if step == steps:
             break
+        if noise is not None:
+            noise.draw(sensed)
         k1 = rhs(t, state)
         k2 = rhs(t + dt / 2, add(state, k1, dt / 2))
         k3 = rhs(t + dt / 2, add(state, k2, dt / 2))

@@ -8,7 +8,14 @@ equations, a fraction of the Python overhead. A merged model holds at most
 :data:`MAX_MERGED_DOF` joints, because Pinocchio's Data carries (nv, nv, nv) tensors whose
 memory grows with the cube of nv (512 MB at nv = 200).
 
-The true ``H_i = M_i qr'' + C_i qr' + g_i`` is computed here for evaluation only.
+The environment (SPEC section 7, :mod:`cdl_el.world.environment`) acts here and nowhere
+else: space sets g = 0 in the models, buoyancy, drag and joint friction add their
+generalized force tau_env(q, q') to the torque, and torque limits clip the controller's
+torque before it reaches the arm:
+
+    M_i(q) q'' + C_i(q, q') q' + g_i(q) = clip(tau_i) + tau_env,i(q, q').
+
+The true ``H_i = M_i qr'' + C_i qr' + g_i - tau_env,i`` is computed here for evaluation only.
 """
 
 from __future__ import annotations
@@ -21,6 +28,13 @@ import pinocchio as pin
 from numpy.typing import NDArray
 
 from cdl_el.errors import RobotError
+from cdl_el.world.environment import (
+    AIR,
+    Environment,
+    EnvironmentForces,
+    friction_torque,
+    pinocchio_external_forces,
+)
 from cdl_el.world.robots import Robot
 
 #: ABA in the WORLD convention is about 20 % faster here than the default (same result to
@@ -64,9 +78,13 @@ class Plant:
 
     Args:
         robots: One :class:`~cdl_el.world.robots.Robot` per agent.
+        environment: The world they move in (default: air).
+        torque_limit: (N, n) or (n,) largest |tau| per joint [N m] the actuators deliver
+            (``inf``: none), or None: no limits.
     """
 
-    def __init__(self, robots: Sequence[Robot]) -> None:
+    def __init__(self, robots: Sequence[Robot], environment: Environment = AIR,
+                 torque_limit: NDArray | None = None) -> None:
         if not robots:
             raise RobotError("the network needs at least one robot")
         dofs = {r.dof for r in robots}
@@ -78,6 +96,10 @@ class Plant:
         self.n = robots[0].dof
         # Own copies: identical agents share one Robot, and a payload event changes one.
         self.models = [pin.Model(r.model) for r in robots]
+        self.environment = environment
+        if environment.preset == "space":
+            for model in self.models:
+                model.gravity = pin.Motion.Zero()
         self.datas = [m.createData() for m in self.models]
         per_group = max(1, MAX_MERGED_DOF // self.n)
         self.groups: list[tuple[int, int, pin.Model, pin.Data, NDArray]] = []
@@ -89,6 +111,9 @@ class Plant:
                                          pin.SE3.Identity())
             self.groups.append((lo * self.n, hi * self.n, merged, merged.createData(),
                                 pin.neutral(merged)))
+        if environment.preset == "space":  # appendModel keeps the URDF's gravity
+            for group in self.groups:
+                group[2].gravity = pin.Motion.Zero()
         self.merged, self.merged_data = self.groups[0][2], self.groups[0][3]
         # Payload events change a tip link's inertia in place (in the agent's model and in
         # its merged group), so bound ABA calls see them; the models as built are the base.
@@ -97,6 +122,10 @@ class Plant:
             (self.models[i].inertias[j].copy(), g[2].inertias[jg].copy())
             for i, (j, (g, jg)) in enumerate(self._tips)]
         self.payload = [0.0] * self.N
+        self.forces = (EnvironmentForces(self.models, environment) if environment.forces
+                       else None)
+        self.torque_limit = (None if torque_limit is None else np.ascontiguousarray(
+            np.broadcast_to(np.asarray(torque_limit, dtype=float), (self.N, self.n))))
         # Continuous joints: the controller's coordinate is the angle; Pinocchio wants
         # (cos, sin). integrate(neutral, theta) maps one to the other for every joint type.
         self.continuous = any(g[2].nq != g[2].nv for g in self.groups)
@@ -124,6 +153,8 @@ class Plant:
         self.models[agent].inertias[j] = own + extra
         group[2].inertias[jg] = merged + extra
         self.payload[agent] = float(mass)
+        if self.forces is not None:
+            self.forces.refresh(agent)
 
     def _config(self, agent: int, theta: NDArray) -> NDArray:
         return self.robots[agent].configuration(theta)
@@ -135,15 +166,36 @@ class Plant:
         For the simulator's hot loop: the views into the buffers are made once, so a call
         is only the ABA calls (one per merged group) and, with several groups, a
         concatenation; each Python-level indirection costs about as much as the ABA of one
-        small arm.
+        small arm. With an environment term or torque limits, one compiled call first
+        writes the torque the arms feel, clip(tau) + tau_env(q, q'), into a buffer of its
+        own.
         """
+        prepare = None
+        if self.forces is not None or self.torque_limit is not None:
+            applied = np.zeros_like(tau)
+            limit = (np.full((self.N, self.n), np.inf) if self.torque_limit is None
+                     else self.torque_limit)
+            forces = self.forces if self.forces is not None else EnvironmentForces(
+                self.models, self.environment)
+            prepare = forces.bind(q, dq, tau, limit, applied)
+            tau = applied
         if self._single:
-            return partial(pin.aba, self.merged, self.merged_data, q, dq, tau, *_CONVENTION)
+            aba = partial(pin.aba, self.merged, self.merged_data, q, dq, tau, *_CONVENTION)
+            if prepare is None:
+                return aba
+
+            def with_environment() -> NDArray:
+                prepare()
+                return aba()
+
+            return with_environment
         parts = [(model, data, neutral, q[lo:hi], dq[lo:hi], tau[lo:hi], model.nq != model.nv)
                  for lo, hi, model, data, neutral in self.groups]
         aba, integrate, concatenate = pin.aba, pin.integrate, np.concatenate
 
         def acceleration() -> NDArray:
+            if prepare is not None:
+                prepare()
             return concatenate([
                 aba(m, d, integrate(m, nu, qg) if cont else qg, dqg, taug, *_CONVENTION)
                 for m, d, nu, qg, dqg, taug, cont in parts])
@@ -157,11 +209,29 @@ class Plant:
                          np.asarray(tau, dtype=float))()
 
     def acceleration_per_agent(self, q: NDArray, dq: NDArray, tau: NDArray) -> NDArray:
-        """q'' (N, n) from (N, n) inputs, one ABA call per agent (reference path)."""
-        return np.stack(
-            [pin.aba(m, d, self._config(i, q[i]), dq[i], tau[i]) for i, (m, d) in
-             enumerate(zip(self.models, self.datas, strict=True))]
-        )
+        """q'' (N, n) from (N, n) inputs, one ABA call per agent (reference path): the
+        torque clipped in NumPy, friction added in NumPy, buoyancy and drag as Pinocchio
+        external forces (:func:`~cdl_el.world.environment.pinocchio_external_forces`)."""
+        env = self.environment
+        out = []
+        for i, (m, d) in enumerate(zip(self.models, self.datas, strict=True)):
+            u = np.asarray(tau[i], dtype=float)
+            if self.torque_limit is not None:
+                u = np.clip(u, -self.torque_limit[i], self.torque_limit[i])
+            if env.joint_friction:
+                u = u + friction_torque(m, dq[i])
+            qi = self._config(i, q[i])
+            if env.fluid:
+                fext = pinocchio_external_forces(m, d, qi, dq[i], env)
+                out.append(pin.aba(m, d, qi, dq[i], u, fext))
+            else:
+                out.append(pin.aba(m, d, qi, dq[i], u))
+        return np.stack(out)
+
+    def environment_torque(self, q: NDArray, dq: NDArray) -> NDArray | None:
+        """tau_env (..., N, n) of samples (..., N, n) [N m], or None in a world without one
+        (air or space, no friction)."""
+        return None if self.forces is None else self.forces(q, dq)
 
     def mass_matrix(self, agent: int, q: NDArray) -> NDArray:
         """M_i(q) (n, n), symmetrised (CRBA fills only the upper triangle); agent is 0-based."""
@@ -179,7 +249,8 @@ class Plant:
 
     def true_H(self, q: NDArray, dq: NDArray, dqr: NDArray, ddqr: NDArray,
                chunk: int = 256) -> NDArray:
-        """H = M(q) qr'' + C(q, q') qr' + g(q) for samples (..., N, n); same shape out.
+        """H = M(q) qr'' + C(q, q') qr' + g(q) - tau_env(q, q') for samples (..., N, n);
+        same shape out.
 
         Per merged group and sample, three Pinocchio calls (CRBA, Coriolis matrix, gravity)
         serve every agent of the group; the products are then taken for a chunk of samples
@@ -208,11 +279,26 @@ class Plant:
                 out[t0:t1, lo:hi] = (
                     (symmetric(M) @ flat[3][t0:t1, lo:hi, None])[..., 0]
                     + (C @ flat[2][t0:t1, lo:hi, None])[..., 0] + g)
-        return out.reshape(shape)
+        out = out.reshape(shape)
+        env = self.environment_torque(q, dq)
+        return out if env is None else out - env
 
-    def inverse_dynamics(self, agent: int, q: NDArray, dq: NDArray, ddq: NDArray) -> NDArray:
-        """RNEA tau = M q'' + C q' + g for samples (T, n) of one agent (0-based)."""
+    def inverse_dynamics(self, agent: int, q: NDArray, dq: NDArray, ddq: NDArray,
+                         environment: bool = True) -> NDArray:
+        """RNEA tau = M q'' + C q' + g - tau_env for samples (T, n) of one agent (0-based).
+
+        ``environment = False`` gives the same arm (payload included) in air: the
+        dynamics a learner that ignored the environment would have to match.
+        """
         q, dq, ddq = (np.atleast_2d(np.asarray(a, dtype=float)) for a in (q, dq, ddq))
         m, d = self.models[agent], self.datas[agent]
-        return np.stack([pin.rnea(m, d, self._config(agent, q[t]), dq[t], ddq[t]).copy()
-                         for t in range(len(q))])
+        if not environment and self.environment.preset == "space":
+            m = pin.Model(m)
+            m.gravity = self.robots[agent].model.gravity
+            d = m.createData()
+        tau = np.stack([pin.rnea(m, d, self._config(agent, q[t]), dq[t], ddq[t]).copy()
+                        for t in range(len(q))])
+        if environment and self.forces is not None:
+            tau -= self.forces(q[:, None, :], dq[:, None, :],
+                               slice(agent, agent + 1))[:, 0]
+        return tau
