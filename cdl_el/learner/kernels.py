@@ -51,8 +51,8 @@ LEADER_ROWS = 2 * LEADER_BLOCK + 1
 #              iw) the graph's CSR in-edges and the active neurons per agent
 #   W_sum      the running sum of What over the learning window; rec_*: the records
 _FLOAT_FIELDS = (
-    "x", "k0", "k1", "k2", "k3", "xs", "noise", "meas", "tau", "S", "S_full", "G", "rk", "e", "r", "y", "dxhat",
-    "d2xhat", "z",
+    "x", "k0", "k1", "k2", "k3", "xs", "noise", "meas", "tau", "S", "S_full", "G", "rk", "e",
+    "r", "y", "dxhat", "d2xhat", "z",
     "par", "K", "Gam", "A0", "chi", "grid", "inv_eta2", "inv_scale2", "centers", "in_w", "W_sum",
     "rec_q", "rec_dq", "rec_tau", "rec_e", "rec_r", "rec_H_nn", "rec_dqr", "rec_ddqr",
     "rec_xhat1", "rec_W_norm", "rec_chi_error", "rec_A_error",
@@ -60,9 +60,10 @@ _FLOAT_FIELDS = (
 _INT_FIELDS = ("in_ptr", "in_src", "active")
 #: The (T, N, n) records, in field order.
 RECORDED_SIGNALS = ("q", "dq", "tau", "e", "r", "H_nn", "dqr", "ddqr", "xhat1", "W_norm")
-(F_X, F_K0, F_K1, F_K2, F_K3, F_XS, F_NOISE, F_MEAS, F_TAU, F_S, F_SFULL, F_G, F_RK, F_E, F_R, F_Y, F_DX, F_D2X, F_Z,
- F_PAR, F_K, F_GAM, F_A0, F_CHI, F_GRID, F_IETA, F_ISCALE, F_CENT, F_INW, F_WSUM, F_RQ, F_RDQ,
- F_RTAU, F_RE, F_RR, F_RH, F_RDQR, F_RDDQR, F_RXH, F_RWN, F_RCHI, F_RA) = range(len(_FLOAT_FIELDS))
+(F_X, F_K0, F_K1, F_K2, F_K3, F_XS, F_NOISE, F_MEAS, F_TAU, F_S, F_SFULL, F_G, F_RK, F_E, F_R,
+ F_Y, F_DX, F_D2X, F_Z, F_PAR, F_K, F_GAM, F_A0, F_CHI, F_GRID, F_IETA, F_ISCALE, F_CENT, F_INW,
+ F_WSUM, F_RQ, F_RDQ, F_RTAU, F_RE, F_RR, F_RH, F_RDQR, F_RDDQR, F_RXH, F_RWN, F_RCHI,
+ F_RA) = range(len(_FLOAT_FIELDS))
 J_PTR, J_SRC, J_ACT = range(len(_INT_FIELDS))
 # Integer scalars at the head of iw; the kernel itself advances K_REC and N_WIN, and names
 # the first diverged agent (1-based) in BAD_AGENT.
@@ -192,7 +193,7 @@ def _agent(fw, iw, stage, step, kout, i):
     """
     N, n, P, SP = iw[I_N], iw[I_n], iw[I_P], iw[I_SP]
     m = 2 * n
-    odq, och, oA, oW = state_offsets(N, n)
+    _, och, oA, oW = state_offsets(N, n)
     oxs, oko = iw[I_FOFF + F_XS], iw[I_FOFF + kout]
     par = _f(fw, iw, F_PAR)
     # The controller's q, q': measured (with the sensors' noise), not the plant's state.

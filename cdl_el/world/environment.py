@@ -299,17 +299,18 @@ def _generalized_forces(kinds, parents, table, params, q, dq, out):
                     if kinds[i, j - 1] != 0:
                         for a in range(3):
                             p[j, a] += w[j, a] * qj
-                for l in range(1, n + 1):
-                    row = table[i, l - 1]
+                for link in range(1, n + 1):
+                    row = table[i, link - 1]
                     mass = row[_MASS]
                     if mass <= 0.0:
                         continue
                     for a in range(3):
-                        c[a] = p[l, a] + (R[l, a, 0] * row[_COM] + R[l, a, 1] * row[_COM + 1]
-                                          + R[l, a, 2] * row[_COM + 2])
-                    # v_l = sum over the joints k that support link l of J_k q_k'
+                        c[a] = p[link, a] + (R[link, a, 0] * row[_COM]
+                                             + R[link, a, 1] * row[_COM + 1]
+                                             + R[link, a, 2] * row[_COM + 2])
+                    # v_l = sum over the joints k that support link link of J_k q_k'
                     vel[:] = 0.0
-                    k = l
+                    k = link
                     while k > 0:
                         dqk = dq[t, i, k - 1]
                         if kinds[i, k - 1] == 0:
@@ -322,13 +323,13 @@ def _generalized_forces(kinds, parents, table, params, q, dq, out):
                                 vel[a] += w[k, a] * dqk
                         k = parents[i, k - 1]
                     s = 1.0 if math.isnan(zs) else 0.5 * (1.0 + math.tanh(
-                        (zs - c[2]) / 0.05))
+                        (zs - c[2]) / SURFACE_WIDTH))
                     speed = math.sqrt(vel[0] ** 2 + vel[1] ** 2 + vel[2] ** 2)
                     vb = s * rho * row[_VOL]
                     vd = 0.5 * s * rho * cd * row[_AREA] * speed
                     for a in range(3):
                         f[a] = -vb * g[a] - vd * vel[a]
-                    k = l
+                    k = link
                     while k > 0:
                         if kinds[i, k - 1] == 0:
                             d0, d1, d2 = c[0] - p[k, 0], c[1] - p[k, 1], c[2] - p[k, 2]
@@ -342,7 +343,7 @@ def _generalized_forces(kinds, parents, table, params, q, dq, out):
                 for j in range(n):
                     v = dq[t, i, j]
                     row = table[i, j]
-                    o[j] += -row[_DAMP] * v - row[_COUL] * math.tanh(v / 0.01)
+                    o[j] += -row[_DAMP] * v - row[_COUL] * math.tanh(v / FRICTION_VELOCITY)
 
 
 @njit(cache=True)
