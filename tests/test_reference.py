@@ -73,3 +73,47 @@ def test_fast_path_equals_reference_in_other_modes(case):
     assert np.abs(fast.dq - ref.dq).max() <= 1e-9
     assert np.abs(fast.q - ref.q).max() <= 1e-9
     assert np.abs(ref.dq).max() > 0.1
+
+
+@pytest.mark.parametrize("world", ["space", "underwater_surface", "friction", "noise",
+                                   "torque_limit"])
+def test_fast_path_equals_reference_in_every_environment(world, tmp_path):
+    """Each world of SPEC 7 on the paper scenario, 4 s: the fast path (compiled tau_env,
+    merged ABA, noise in the kernel's measurement) equals the reference (Pinocchio external
+    forces per agent, NumPy friction, clipping and noise) to 1e-9, and the world changed the
+    trajectory (against air, by more than 1e-4)."""
+    duration = 2.0
+    sections: dict = {}
+    if world == "space":
+        sections["environment"] = {"preset": "space"}
+    elif world == "underwater_surface":
+        # z = 0 runs through the paper arms' vertical plane: links cross the surface.
+        sections["environment"] = {"preset": "underwater", "surface": 0.0,
+                                   "drag_coefficient": 2.0}
+    elif world == "friction":
+        urdfs = []
+        for k in range(1, 6):
+            text = (REPO / "urdf" / f"paper_robot_{k}.urdf").read_text()
+            text = text.replace('type="revolute">', 'type="revolute"><dynamics damping="0.3" '
+                                                    'friction="0.5"/>')
+            path = tmp_path / f"paper_robot_{k}.urdf"
+            path.write_text(text)
+            urdfs.append(str(path))
+        sections["robots"] = {"urdf": urdfs}
+        sections["environment"] = {"joint_friction": True}
+    elif world == "noise":
+        sections["environment"] = {"noise_q": 1e-3, "noise_dq": 1e-2}
+    else:
+        sections["controller"] = {"torque_limit": [3.0, 1.0]}
+    scn = _paper(duration, **sections)
+    if world == "friction":
+        assert np.allclose(scn.plant.models[0].damping, 0.3)
+    fast = scn.closed_loop().run(duration, 1e-3, 10, noise=scn.sensor_noise())
+    ref = simulate(scn.plant, scn.leader, scn.graph, scn.network, scn.gains, scn.q0, scn.dq0,
+                   duration, 1e-3, 10, noise=scn.sensor_noise())
+    assert np.abs(fast.dq - ref.dq).max() <= 1e-9
+    assert np.abs(fast.q - ref.q).max() <= 1e-9
+    air = _paper(duration).closed_loop().run(duration, 1e-3, 10)
+    assert np.abs(fast.q - air.q).max() > 1e-4
+    if world == "torque_limit":
+        assert (np.abs(fast.tau) > np.array([3.0, 1.0])).any()  # the limit bound

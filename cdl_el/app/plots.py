@@ -170,11 +170,18 @@ def make_figures(tr: dict[str, np.ndarray], metrics: dict,
                         label=f"agent {i + 1}: true H (RNEA)" if j == 0 else None)
                 ax.plot(to[last], Hh[last, i, j], color=colors[i], lw=1.0, ls="--",
                         label=rf"agent {i + 1}: saved $\bar W^T S$" if j == 0 else None)
+            if "H_air" in orbit:
+                # What the arm alone would need: the learner learned the world as well.
+                ax.plot(to[last], orbit["H_air"][last, 0, j], color="0.35", lw=1.2, ls=":",
+                        label="agent 1: the same arm in air (RNEA)" if j == 0 else None)
             ax.set(xlabel="time [s]", ylabel=f"H{j + 1} [N m]", title=f"joint {j + 1}")
             ax.grid(alpha=0.3)
         for ax in list(axes.flat)[n:]:
             ax.set_visible(False)
-        fig.suptitle("Learned dynamics on the leader's orbit (last two periods)")
+        world = (metrics.get("environment") or {}).get("preset", "air")
+        fig.suptitle("Learned dynamics on the leader's orbit (last two periods)"
+                     + (f", {world}: the true H includes the environment"
+                        if "H_air" in orbit else ""))
         fig.legend(*axes.flat[0].get_legend_handles_labels(), loc="outside right upper",
                    fontsize=8)
         figures["fig6_learned_dynamics"] = fig
