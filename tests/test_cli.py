@@ -202,7 +202,8 @@ def test_help_lists_exit_codes_scenarios_and_defaults(capsys):
         main(["--help"])
     text = capsys.readouterr().out
     assert "exit codes:" in text and "4    the run completed but does not track" in text
-    assert "bundled scenarios: panda_5agents, paper_2dof, ur5_5agents" in text
+    assert ("bundled scenarios: panda_5agents, paper_2dof, ur5_5agents, ur5_pick_and_place, "
+            "ur5_space, ur5_underwater") in " ".join(text.split())
     assert main(["configs"]) == 0
     assert "paper_2dof" in capsys.readouterr().out
     assert main(["--robot", "ur5", "--agents", "0", "--quiet"]) == 2

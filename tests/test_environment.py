@@ -312,7 +312,7 @@ def test_pick_and_place_window_under_load_sees_the_payload(tmp_path):
     """A model saved from a window while the 2 kg are held is the loaded arm's H
     (independently: the agents' URDFs with a point mass at the tip link's origin), and
     is far from the unloaded arm's."""
-    out, metrics = _run(tmp_path, "ur5_pick_and_place", "--set",
+    out, _ = _run(tmp_path, "ur5_pick_and_place", "--set",
                         "learning.window=[150.0, 200.0]", "--duration", "200", "--set",
                         'events=[{t = 100.0, kind = "payload", mass = 2.0}]')
     from conftest import saved_model_torque

@@ -29,6 +29,16 @@ def write_figures(folder: Path, ev: Evaluation) -> list[Path]:
     return paths
 
 
+def _event_label(event: dict) -> str:
+    """``payload 2 kg (agent 1) at 100 s``: the kind, its main field, when."""
+    what = event["kind"]
+    if "mass" in event:
+        what += f" {event['mass']:g} kg"
+    if event.get("agent") is not None:
+        what += f" (agent {event['agent']})"
+    return f"{what} at {event['t_applied']:g} s"
+
+
 def _grid(n: int) -> tuple[int, int]:
     """Rows and columns of one panel per joint: at most 3 columns (n = 7: 3 x 3)."""
     cols = min(n, 3)
@@ -108,8 +118,8 @@ def make_figures(tr: dict[str, np.ndarray], metrics: dict,
             from matplotlib.lines import Line2D
 
             handles.append(Line2D([], [], color="0.35", lw=0.9, ls=":"))
-            labels.append("events: " + ", ".join(f"{e['kind']} {e['t_applied']:g} s"
-                                                  for e in events[:3]))
+            labels.append("events: " + ", ".join(_event_label(e) for e in events[:3])
+                          + (f" and {len(events) - 3} more" if len(events) > 3 else ""))
         for h, lab in extra or []:
             handles.append(h)
             labels.append(lab)
@@ -167,7 +177,7 @@ def make_figures(tr: dict[str, np.ndarray], metrics: dict,
             ax = axes.flat[j]
             for i in range(N):
                 ax.plot(to[last], Ht[last, i, j], color=colors[i], lw=1.6, alpha=0.6,
-                        label=f"agent {i + 1}: true H (RNEA)" if j == 0 else None)
+                        label=f"agent {i + 1}: true H" if j == 0 else None)
                 ax.plot(to[last], Hh[last, i, j], color=colors[i], lw=1.0, ls="--",
                         label=rf"agent {i + 1}: saved $\bar W^T S$" if j == 0 else None)
             if "H_air" in orbit:
