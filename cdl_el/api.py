@@ -266,10 +266,12 @@ def execute(options: RunOptions, scenario: Scenario | None = None, *,
     duration = sim["duration"]
     loop = scn.closed_loop(W0=W0, adapt=(mode == "adaptive"), centers0=centers0)
     best = mode == "adaptive" and cfg["learning"]["consolidation"] == "best"
+    channel = scn.channel()
     res = loop.run(duration, sim["dt"], scn.record_every, scn.window, sim["divergence_bound"],
                    progress=None if progress is None else (lambda t: progress(t, duration)),
-                   should_stop=should_stop, monitor=monitor, timeline=scn.timeline(),
-                   leakage_off_at=scn.window[0] if best else None, noise=scn.sensor_noise())
+                   should_stop=should_stop, monitor=monitor, timeline=scn.timeline(channel),
+                   leakage_off_at=scn.window[0] if best else None, noise=scn.sensor_noise(),
+                   channel=channel)
     if progress is not None and res.status != "completed":
         progress(duration, duration)  # the end, for a progress bar to close
     ev = evaluate(scn, res, mode)

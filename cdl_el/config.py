@@ -173,6 +173,27 @@ def edges() -> Checker:
     return check
 
 
+def schedule() -> Checker:
+    """A switching topology: a non-empty list of ``{edges = [[s, t(, w)], ...], dwell = s}``."""
+    edge_list = edges()
+
+    def check(key: str, v: Any) -> list[dict[str, Any]]:
+        if not isinstance(v, list) or not v:
+            raise ConfigError(key, "must be a non-empty list of {edges = [[source, target], "
+                                   "...], dwell = seconds}")
+        out = []
+        for k, item in enumerate(v):
+            where = f"{key}[{k}]"
+            if not isinstance(item, Mapping) or set(item) != {"edges", "dwell"}:
+                raise ConfigError(where, f"must be a table {{edges = [...], dwell = s}}, got "
+                                         f"{item!r}")
+            dwell = real(0.0, strict_lo=True)(f"{where}.dwell", item["dwell"])
+            out.append({"edges": edge_list(f"{where}.edges", item["edges"]), "dwell": dwell})
+        return out
+
+    return check
+
+
 def path_list() -> Checker:
     def check(key: str, v: Any) -> list[str]:
         if isinstance(v, str):
@@ -273,8 +294,13 @@ SCHEMA: dict[str, dict[str, tuple[Checker, Any]]] = {
         "phase": (vector(), None),
         "time_offset": (real(), 0.0),
     },
-    "graph": {
+    "graph": {  # SPEC sections 2 and 8
         "edges": (edges(), None),
+        "period": (real(0.0), 0.0),  # [s] between message exchanges; 0: continuous
+        "loss": (real(0.0), 0.0),  # per edge and exchange, in [0, 1)
+        "hold": (string(("predict", "zero_order")), "predict"),
+        "timeout": (real(0.0, strict_lo=True), 1.0),  # [s]: older held values are absent
+        "schedule": (schedule(), None),  # [{edges = [...], dwell = s}, ...], cycled
     },
     "estimator": {
         "beta1": (real(0.0, strict_lo=True), 1.0),
@@ -434,6 +460,13 @@ def _check_consistency(cfg: dict[str, Any]) -> None:
     if (cfg["leader"]["A0"] is None) != (cfg["leader"]["chi0"] is None):
         raise ConfigError("leader.A0", "give both leader.A0 and leader.chi0, or neither (a "
                                        "periodic leader from leader.nominal/amplitude/frequency)")
+    g = cfg["graph"]
+    if not g["loss"] < 1.0:
+        raise ConfigError("graph.loss", f"must be in [0, 1) (a probability per edge and "
+                                        f"exchange), got {g['loss']:g}")
+    if g["loss"] > 0 and g["period"] == 0:
+        raise ConfigError("graph.loss", "needs sampled messages: set graph.period (e.g. "
+                                        "--set graph.period=0.01)")
     check_timing(cfg)
 
 
@@ -450,6 +483,14 @@ def check_timing(cfg: dict[str, Any]) -> None:
     steps = sim["duration"] / sim["dt"]
     if abs(steps - round(steps)) > 1e-6 * steps:
         raise ConfigError("simulation.duration", "must be a whole number of steps dt")
+    period = cfg["graph"]["period"]
+    if period > 0:
+        ratio = period / sim["dt"]
+        if ratio < 1 - 1e-9 or abs(ratio - round(ratio)) > 1e-6 * ratio:
+            fix = max(1, round(ratio)) * sim["dt"]
+            raise ConfigError("graph.period", f"{period:g} s is not a whole multiple of "
+                                              f"simulation.dt = {sim['dt']:g} s; use e.g. "
+                                              f"--set graph.period={fix:g}")
     win = cfg["learning"]["window"]
     if win is not None and win[1] > sim["duration"] + 1e-9:
         raise ConfigError("learning.window", f"[{win[0]:g}, {win[1]:g}] ends after the run "

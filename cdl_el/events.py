@@ -19,6 +19,10 @@ Kinds:
 * ``payload``: from ``t`` on, the agent carries a point mass ``mass`` [kg] at the origin of
   its tip link (the last link reached through movable joints), replacing what it carried
   before (``mass = 0`` drops it; SPEC section 7).
+* ``link_down`` / ``link_up``: the graph's edge ``edge = [source, target]`` stops / resumes
+  delivering messages (SPEC section 8).
+* ``agent_down`` / ``agent_up``: agent ``agent`` stops / resumes sending (it keeps
+  controlling its arm from its own estimate).
 """
 
 from __future__ import annotations
@@ -58,10 +62,35 @@ def _agent(where: str, v: Any) -> int | None:
     return int(v)
 
 
+def _required_agent(where: str, v: Any) -> int:
+    agent = _agent(where, v)
+    if agent is None:
+        raise ConfigError(where, "is required (an agent number >= 1)")
+    return agent
+
+
+def _edge(where: str, v: Any) -> list[int]:
+    if (not isinstance(v, list) or len(v) != 2
+            or any(isinstance(x, bool) or not isinstance(x, int) or x < 0 for x in v)):
+        raise ConfigError(where, f"must be [source, target] (node numbers, 0 = leader), got "
+                                 f"{v!r}")
+    return [int(v[0]), int(v[1])]
+
+
 KINDS: dict[str, EventKind] = {
     "payload": EventKind("payload", {"mass": (_mass, REQUIRED), "agent": (_agent, None)},
                          "the agent now carries a point mass [kg] at its tip link"),
+    "link_down": EventKind("link_down", {"edge": (_edge, REQUIRED)},
+                           "the edge [source, target] stops delivering messages"),
+    "link_up": EventKind("link_up", {"edge": (_edge, REQUIRED)},
+                         "the edge [source, target] delivers messages again"),
+    "agent_down": EventKind("agent_down", {"agent": (_required_agent, REQUIRED)},
+                            "the agent stops sending"),
+    "agent_up": EventKind("agent_up", {"agent": (_required_agent, REQUIRED)},
+                          "the agent sends again"),
 }
+#: The kinds that change the communication graph (:mod:`cdl_el.communication`).
+GRAPH_KINDS = ("link_down", "link_up", "agent_down", "agent_up")
 
 
 def validate_events(raw: Any, duration: float, agents: int) -> list[dict[str, Any]]:
@@ -109,6 +138,10 @@ def validate_events(raw: Any, duration: float, agents: int) -> list[dict[str, An
         if fields.get("agent") is not None and fields["agent"] > agents:
             raise ConfigError(f"{where}.agent", f"agent {fields['agent']} does not exist "
                                                 f"(the run has agents 1..{agents})")
+        for node in fields.get("edge") or []:
+            if node > agents:
+                raise ConfigError(f"{where}.edge", f"names node {node}, but nodes are 0 "
+                                                   f"(leader) to {agents}")
         out.append({"t": float(t), "kind": kind, **fields})
     return sorted(out, key=lambda e: e["t"])
 
@@ -118,4 +151,4 @@ def event_steps(events: list[dict[str, Any]], dt: float) -> list[int]:
     return [int(math.ceil(e["t"] / dt - 1e-9)) for e in events]
 
 
-__all__ = ["KINDS", "EventKind", "event_steps", "validate_events"]
+__all__ = ["GRAPH_KINDS", "KINDS", "EventKind", "event_steps", "validate_events"]

@@ -76,6 +76,7 @@ class Graph:
         self._check_assumption_2()
         order = sorted(triples, key=lambda e: (e[1], e[0]))
         self.in_src = np.array([e[0] for e in order], dtype=np.int64)
+        self.in_dst = np.array([e[1] for e in order], dtype=np.int64)
         self.in_weight = np.array([e[2] for e in order], dtype=float)
         counts = np.bincount([e[1] for e in order], minlength=N + 1)[1:]
         self.in_ptr = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)

@@ -96,6 +96,44 @@ def _leader_states(leader, t: NDArray) -> NDArray:
     return leader.state(t)
 
 
+def _communication_report(scn: Scenario, res: SimulationResult,
+                          agents: list[dict[str, Any]]) -> dict[str, Any]:
+    """The network's settings, and per agent (into ``agents``) the time it last had a path
+    from the leader (the leader time of the freshest information that can have reached it,
+    :class:`~cdl_el.communication.Channel`) and whether its estimator converged (both errors
+    below ``metrics.settling_threshold`` at the end). Agents whose information is older than
+    the channel's threshold at the end are cut off for good, named in one warning."""
+    g = scn.config["graph"]
+    report: dict[str, Any] = {
+        "period": g["period"], "loss": g["loss"], "hold": g["hold"], "timeout": g["timeout"],
+        "schedule": g["schedule"], "cut_off_agents": []}
+    channel = res.extra.get("channel")
+    threshold = scn.config["metrics"]["settling_threshold"]
+    t_end = float(res.t[-1]) if len(res.t) else 0.0
+    fresh = channel.freshest(t_end) if channel is not None else np.full(scn.N, t_end)
+    limit = channel.cut_off_threshold() if channel is not None else np.inf
+    for i, entry in enumerate(agents):
+        last = fresh[i]
+        entry["last_path_time"] = None if not np.isfinite(last) else float(last)
+        if channel is not None and not g["schedule"]:
+            # (a switching topology loses and regains paths every dwell by design)
+            entry["leader_outages"] = channel.outages[i]
+        entry["estimator_converged"] = bool(
+            len(res.t) and max(res.chi_error[-1, i], res.A_error[-1, i]) < threshold)
+        if t_end - last > limit:
+            report["cut_off_agents"].append(i + 1)
+    cut = report["cut_off_agents"]
+    if cut:
+        when = sorted({agents[i - 1]["last_path_time"] for i in cut},
+                      key=lambda v: -1 if v is None else v)
+        times = ", ".join("never" if v is None else f"t = {v:g} s" for v in when)
+        report["warning"] = (
+            f"agent{'s' if len(cut) > 1 else ''} {', '.join(map(str, cut))} cut off from the "
+            f"leader for good (last path from the leader: {times}); "
+            "from then on they can only predict it on their own")
+    return report
+
+
 def _has_environment_term(scn: Scenario) -> bool:
     """The world adds something to the arm's air dynamics (space, water, friction)."""
     env = scn.environment
@@ -220,6 +258,8 @@ def evaluate(scn: Scenario, res: SimulationResult, mode: str) -> Evaluation:
                 np.abs(res.tau[:, i]) > plant.torque_limit[i], axis=0).tolist()
         agents.append(entry)
 
+    communication = _communication_report(scn, res, agents)
+
     def worst(key: str) -> float | None:
         vals = [a[key] for a in agents if a.get(key) is not None]
         return max(vals) if vals else None
@@ -260,6 +300,8 @@ def evaluate(scn: Scenario, res: SimulationResult, mode: str) -> Evaluation:
         },
         "events": [{**e, "t_applied": t} for e, t in zip(scn.events, scn.event_times(),
                                                             strict=True)],
+        "communication": communication,
+        "warnings": ([communication["warning"]] if communication.get("warning") else []),
         "environment": {**scn.environment.describe(),
                         "torque_limit": cfg["controller"]["torque_limit"]},
         "consolidation": method,

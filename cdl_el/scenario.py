@@ -18,8 +18,9 @@ from numpy.typing import NDArray
 from cdl_el import config as config_mod
 from cdl_el import design
 from cdl_el.config import AUTO
-from cdl_el.errors import ConfigError
-from cdl_el.events import event_steps
+from cdl_el.communication import Channel, build_channel, check_graph_events
+from cdl_el.errors import ConfigError, GraphError
+from cdl_el.events import GRAPH_KINDS, event_steps
 from cdl_el.graph import Graph, default_edges
 from cdl_el.leader import Leader, default_harmonics, periodic_leader
 from cdl_el.learner.features import pack_z
@@ -69,12 +70,24 @@ class Scenario:
         dt = self.config["simulation"]["dt"]
         return [k * dt for k in event_steps(self.events, dt)]
 
-    def timeline(self) -> list[tuple[int, Any]]:
+    def channel(self) -> Channel | None:
+        """A fresh channel for one run (None: the paper's ideal network, no graph events)."""
+        return build_channel(self.config, self.graph)
+
+    def timeline(self, channel: Channel | None = None) -> list[tuple[int, Any]]:
         """The (step, action) pairs for :meth:`ClosedLoop.run`, with the world reset to its
-        state at t = 0 first."""
+        state at t = 0 first; graph events act on ``channel`` (that run's)."""
         self.world_at(-1.0)
         steps = event_steps(self.events, self.config["simulation"]["dt"])
-        return [(k, partial(self._apply, e)) for k, e in zip(steps, self.events, strict=True)]
+        out = []
+        for k, e in zip(steps, self.events, strict=True):
+            if e["kind"] in GRAPH_KINDS:
+                if channel is None:
+                    raise ValueError("graph events need the run's channel")
+                out.append((k, partial(_apply_graph_event, channel, e)))
+            else:
+                out.append((k, partial(self._apply, e)))
+        return out
 
     def world_at(self, t: float) -> None:
         """Put the world (the plant) in its state at time t: every event that took effect at
@@ -86,6 +99,8 @@ class Scenario:
                 self._apply(event)
 
     def _apply(self, event: dict[str, Any]) -> None:
+        if event["kind"] in GRAPH_KINDS:
+            return  # the network, not the world: applied to the run's channel
         if event["kind"] == "payload":
             agents = range(self.N) if event["agent"] is None else [event["agent"] - 1]
             for agent in agents:
@@ -121,6 +136,46 @@ class Scenario:
         return ClosedLoop(self.plant, self.leader, self.graph, self.network, self.gains,
                           self.q0, self.dq0, W0=W0, adapt=adapt, centers0=centers0,
                           chihat0=chihat0)
+
+
+def _apply_graph_event(channel: Channel, event: dict[str, Any]) -> None:
+    kind = event["kind"]
+    if kind in ("link_down", "link_up"):
+        channel.link(*event["edge"], up=kind == "link_up")
+    else:
+        channel.agent(event["agent"], up=kind == "agent_up")
+
+
+def _graph(cfg: dict[str, Any], N: int) -> Graph:
+    """The graph: ``graph.edges`` (default topology if none), or, with a schedule, the union
+    of its edge sets (it replaces ``graph.edges``, which the resolved config then lists),
+    which must contain a spanning tree rooted at the leader."""
+    g = cfg["graph"]
+    if g["schedule"] is None:
+        if g["edges"] is None:
+            g["edges"] = [list(e) for e in default_edges(N)]
+        return Graph(N, g["edges"])
+    union: dict[tuple[int, int], float] = {}
+    for k, item in enumerate(g["schedule"]):
+        for j, (src, dst, w) in enumerate(item["edges"]):
+            key = (int(src), int(dst))
+            if key in union and union[key] != w:
+                raise ConfigError(f"graph.schedule[{k}].edges[{j}]", f"edge {src} -> {dst} has "
+                                                                     f"weight {w:g} here and "
+                                                                     f"{union[key]:g} in an "
+                                                                     "earlier set")
+            for node in key:
+                if not 0 <= node <= N:
+                    raise ConfigError(f"graph.schedule[{k}].edges[{j}]", f"names node {node}, "
+                                                                         f"but nodes are 0 "
+                                                                         f"(leader) to {N}")
+            union[key] = w
+    g["edges"] = [[s, t, w] for (s, t), w in union.items()]
+    try:
+        return Graph(N, g["edges"])
+    except GraphError as exc:
+        raise ConfigError("graph.schedule", "the union of its edge sets has no spanning tree "
+                                            f"rooted at the leader: {exc}") from None
 
 
 def _per_agent(key: str, value: Any, N: int, n: int, default: Any = 0.0) -> np.ndarray:
@@ -455,9 +510,8 @@ def build(cfg: dict[str, Any]) -> Scenario:
                   _torque_limit(cfg["controller"]["torque_limit"], robots))
     n = plant.n
     leader = _leader(cfg, robots[0], ready[0], n)
-    if cfg["graph"]["edges"] is None:
-        cfg["graph"]["edges"] = [list(e) for e in default_edges(N)]
-    graph = Graph(N, cfg["graph"]["edges"])
+    graph = _graph(cfg, N)
+    check_graph_events(cfg["events"], graph)
     orbit = _orbit(leader)  # the leader's reference over a period, for every design step
     network = _network(cfg, orbit, n)
     gains = _resolve_gains(cfg, nominal, leader, orbit, network, n)

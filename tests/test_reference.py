@@ -117,3 +117,46 @@ def test_fast_path_equals_reference_in_every_environment(world, tmp_path):
     assert np.abs(fast.q - air.q).max() > 1e-4
     if world == "torque_limit":
         assert (np.abs(fast.tau) > np.array([3.0, 1.0])).any()  # the limit bound
+
+
+@pytest.mark.parametrize("case", ["predict_loss", "zero_order_timeout", "schedule",
+                                  "link_and_agent_events", "sampled_with_events"])
+def test_fast_path_equals_reference_over_imperfect_networks(case):
+    """Layer 1 over the channel of SPEC 8, paper scenario, 2 s: the fast path (the kernels'
+    message path) equals the reference (a per-edge NumPy law, held values in its RK4 state)
+    to 1e-9, and the network changed the estimates (against the ideal one, by more than
+    1e-3)."""
+    graph, events = {}, None
+    if case == "predict_loss":
+        graph = {"period": 0.01, "loss": 0.3}
+    elif case == "zero_order_timeout":
+        graph = {"period": 0.005, "loss": 0.5, "hold": "zero_order", "timeout": 0.02}
+    elif case == "schedule":
+        graph = {"schedule": [{"edges": [[0, 1], [1, 2], [3, 4]], "dwell": 0.5},
+                              {"edges": [[1, 3], [4, 5]], "dwell": 0.5}]}
+    elif case == "link_and_agent_events":
+        events = [{"t": 0.7, "kind": "link_down", "edge": [1, 3]},
+                  {"t": 1.2, "kind": "agent_down", "agent": 1},
+                  {"t": 1.5, "kind": "agent_up", "agent": 1},
+                  {"t": 1.6, "kind": "link_up", "edge": [1, 3]}]
+    else:
+        graph = {"period": 0.02, "loss": 0.2}
+        events = [{"t": 0.5, "kind": "agent_down", "agent": 3},
+                  {"t": 1.0, "kind": "agent_up", "agent": 3}]
+    raw = config.read_raw(config.bundled_config_path())
+    base = config.bundled_config_path().parent
+    raw["simulation"]["duration"] = 2.0
+    raw["graph"] = {**raw.get("graph", {}), **graph}
+    if events:
+        raw["events"] = events
+    scn = build(config.validate(raw, base))
+    channel = scn.channel()
+    fast = scn.closed_loop().run(2.0, 1e-3, 10, timeline=scn.timeline(channel),
+                                 channel=channel)
+    channel = scn.channel()
+    ref = simulate(scn.plant, scn.leader, scn.graph, scn.network, scn.gains, scn.q0,
+                   scn.dq0, 2.0, 1e-3, 10, channel=channel, timeline=scn.timeline(channel))
+    assert np.abs(fast.dq - ref.dq).max() <= 1e-9
+    assert np.abs(fast.q - ref.q).max() <= 1e-9
+    ideal = _paper(2.0).closed_loop().run(2.0, 1e-3, 10)
+    assert np.abs(fast.chi_error - ideal.chi_error).max() > 1e-3

@@ -164,6 +164,8 @@ def run(args: argparse.Namespace) -> int:
     if not args.quiet:
         print(summary_table(metrics))
         print(f"run directory: {out}")
+    for warning in metrics.get("warnings", []):
+        sys.stderr.write(f"cdl-el: warning: {warning}\n")
     status = metrics["status"]
     if status == "diverged":
         sys.stderr.write(f"cdl-el: error: {metrics['message']}; partial results kept in "
@@ -304,6 +306,18 @@ def summary_table(metrics: dict[str, Any]) -> str:
                      "the arm alone): " + ", ".join(
                          f"agent {a['agent']} {pct(a['learned_H_vs_air_vector_relative_rms'])}"
                          for a in metrics["agents"]))
+    comm = metrics.get("communication") or {}
+    if comm and (comm.get("period") or comm.get("schedule") or any(
+            e.get("kind", "").startswith(("link", "agent")) for e in metrics.get("events", []))):
+        lines.insert(1, f"graph: period={comm['period']:g} s  loss={comm['loss']:g}  "
+                        f"hold={comm['hold']}  timeout={comm['timeout']:g} s"
+                        + (f"  schedule of {len(comm['schedule'])} sets" if comm["schedule"]
+                           else ""))
+        lines.append("last path from the leader / estimator converged: " + ", ".join(
+            f"agent {a['agent']} "
+            + ("never" if a.get("last_path_time") is None else f"{a['last_path_time']:g} s")
+            + (" / yes" if a.get("estimator_converged") else " / no")
+            for a in metrics["agents"]))
     if s.get("torque_saturation_fraction_max") is not None:
         lines.append("torque saturated (fraction of records, per joint): " + "; ".join(
             f"agent {a['agent']} " + " ".join(f"{100 * x:.1f}%"

@@ -53,6 +53,8 @@ from cdl_el.world.robots import example_robot_data_share
 
 #: Spacing of the agents' bases along x [m] when nothing was recorded (``run --view``).
 BASE_SPACING = 1.2
+#: The colour of an arm cut off from the leader for good (RGBA): greyed out.
+CUT_OFF_COLOR = [0.62, 0.62, 0.62, 0.55]
 #: The ghost's colour and opacity (RGBA).
 GHOST_COLOR = [*GHOST_RGB, GHOST_OPACITY]
 #: Default camera: vertical field of view, elevation above the row [deg], margin (fraction
@@ -121,6 +123,9 @@ class Recording:
     offsets: list[np.ndarray] = field(default_factory=list)
     #: per drawn arm: label centre (world) and its width and height [m]
     labels: list[tuple[np.ndarray, float, float]] = field(default_factory=list)
+    #: agents the run reports cut off from the leader for good -> the time they last had a
+    #: path from it [s] (None: never); drawn greyed out
+    cut_off: dict[int, float | None] = field(default_factory=dict)
 
 
 def _package_dirs(run_dir: Path, source: str) -> list[str]:
@@ -258,12 +263,24 @@ def load_recording(run_dir: str | Path, agents: list[int] | None = None) -> Reco
         geom = _visual_geometry(i, model, text, _package_dirs(run_dir, entry["source"]))
         arms.append(PlaybackArm(i, entry.get("robot", f"agent_{i}"), model, geom,
                                 _visuals(geom)))
-    rec = Recording(run_dir, t, q, q_leader, arms)
+    rec = Recording(run_dir, t, q, q_leader, arms, cut_off=_cut_off(run_dir))
     stride = max(1, int(np.ceil(len(t) / _LAYOUT_SAMPLES)))
     picks = np.unique(np.r_[np.arange(0, len(t), stride), len(t) - 1])
     _layout(rec, [_sweep(arm, np.concatenate([q[picks, arm.agent - 1], q_leader[picks]]))
                   for arm in arms])
     return rec
+
+
+def _cut_off(run_dir: Path) -> dict[int, float | None]:
+    """metrics.json's agents cut off from the leader for good, with their last-path times."""
+    try:
+        metrics = json.loads((run_dir / "metrics.json").read_text())
+    except (OSError, ValueError):
+        return {}
+    cut = (metrics.get("communication") or {}).get("cut_off_agents") or []
+    agents = metrics.get("agents", [])
+    return {int(i): agents[i - 1].get("last_path_time") if i <= len(agents) else None
+            for i in cut}
 
 
 def live_recording(robots, q0: np.ndarray) -> Recording:
@@ -564,10 +581,13 @@ class SceneBuilder:
         self._data = [(arm.model.createData(), pin.GeometryData(arm.visual_model))
                       for arm in rec.arms]
         for k, arm in enumerate(rec.arms):
+            cut = arm.agent in rec.cut_off
             for prefix, ghost in (("agent", False), ("ghost", True)):
                 node = root[f"{prefix}_{arm.agent}"]
                 for v in arm.visuals:
-                    material = _material(v.color, ghost)
+                    # An arm cut off from the leader is drawn greyed out.
+                    color = CUT_OFF_COLOR if cut and not ghost else v.color
+                    material = _material(color, ghost)
                     if v.mesh is not None:
                         obj = SharedMesh(v.mesh, material, v.mesh.key not in sent)
                         sent.add(v.mesh.key)
@@ -579,7 +599,12 @@ class SceneBuilder:
                 node.set_transform(base_offset(rec, k))
             centre, w, h = rec.labels[k]
             label = root[f"label_{arm.agent}"]
-            label.set_object(Sprite(_label_png(f"agent {arm.agent}"), w, h))
+            text = f"agent {arm.agent}"
+            if cut:
+                when = rec.cut_off[arm.agent]
+                text += (" (never heard the leader)" if when is None
+                         else f" (cut off at {when:g} s)")
+            label.set_object(Sprite(_label_png(text), w, h))
             T = np.eye(4)
             T[:3, 3] = centre
             label.set_transform(T)

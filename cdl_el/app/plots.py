@@ -34,6 +34,8 @@ def _event_label(event: dict) -> str:
     what = event["kind"]
     if "mass" in event:
         what += f" {event['mass']:g} kg"
+    if "edge" in event:
+        what += f" {event['edge'][0]}->{event['edge'][1]}"
     if event.get("agent") is not None:
         what += f" (agent {event['agent']})"
     return f"{what} at {event['t_applied']:g} s"

@@ -103,3 +103,77 @@ def estimator_second_derivative(
             else:
                 for a in range(m):
                     out[i, a] += w1 * (dchihat[j - 1, a] - dchihat[i, a])
+
+
+@njit(cache=True, inline="always")
+def agent_estimator_messages(i, chihat, Ahat, chi0, A0, in_ptr, in_src, in_weight, beta1,
+                             beta2, use, sampled, predict, held, held_A, dchihat, dAhat,
+                             dheld):
+    """:func:`agent_estimator` over an imperfect network (SPEC section 8), for agent i.
+
+    Only in-edges with ``use[e]`` contribute. Continuous messages (``sampled`` false): the
+    neighbour's current state, as in the paper. Sampled messages: the value held from the
+    last delivery on that edge, ``held[e]`` (chihat_j) and ``held_A[e]`` (Ahat_j), whose own
+    derivative is written to ``dheld[e]``: Ahat_i held[e] (``predict``: propagated with the
+    receiver's estimate of A0, exact once Ahat_i = A0) or 0 (zero-order hold). A held value
+    keeps being propagated while it is stale; it is just not used.
+    """
+    m = chihat.shape[1]
+    for a in range(m):
+        s = 0.0
+        for b in range(m):
+            s += Ahat[i, a, b] * chihat[i, b]
+        dchihat[i, a] = s
+        for b in range(m):
+            dAhat[i, a, b] = 0.0
+    for e in range(in_ptr[i], in_ptr[i + 1]):
+        if sampled:
+            for a in range(m):
+                s = 0.0
+                if predict:
+                    for b in range(m):
+                        s += Ahat[i, a, b] * held[e, b]
+                dheld[e, a] = s
+        if use[e] == 0:
+            continue
+        w1 = beta1 * in_weight[e]
+        w2 = beta2 * in_weight[e]
+        j = in_src[e]
+        if sampled:
+            src, src_A = held[e], held_A[e]
+        elif j == 0:
+            src, src_A = chi0, A0
+        else:
+            src, src_A = chihat[j - 1], Ahat[j - 1]
+        for a in range(m):
+            dchihat[i, a] += w1 * (src[a] - chihat[i, a])
+            for b in range(m):
+                dAhat[i, a, b] += w2 * (src_A[a, b] - Ahat[i, a, b])
+
+
+@njit(cache=True)
+def estimator_second_derivative_messages(chihat, Ahat, dchihat, dAhat, dchi0, in_ptr, in_src,
+                                         in_weight, beta1, use, sampled, dheld, out):
+    """:func:`estimator_second_derivative` over an imperfect network: only the edges in use,
+    each contributing its source's derivative: the neighbour's chihat_j' (continuous) or the
+    held value's own derivative ``dheld[e]`` (sampled)."""
+    N, m = chihat.shape
+    for i in range(N):
+        for a in range(m):
+            s = 0.0
+            for b in range(m):
+                s += dAhat[i, a, b] * chihat[i, b] + Ahat[i, a, b] * dchihat[i, b]
+            out[i, a] = s
+        for e in range(in_ptr[i], in_ptr[i + 1]):
+            if use[e] == 0:
+                continue
+            j = in_src[e]
+            w1 = beta1 * in_weight[e]
+            if sampled:
+                src = dheld[e]
+            elif j == 0:
+                src = dchi0
+            else:
+                src = dchihat[j - 1]
+            for a in range(m):
+                out[i, a] += w1 * (src[a] - dchihat[i, a])

@@ -20,7 +20,12 @@ from numba.extending import intrinsic
 from numpy.typing import NDArray
 
 from cdl_el.learner.controller import agent_errors, agent_features, dot, torque, weight_drive
-from cdl_el.learner.estimator import agent_estimator, estimator_second_derivative
+from cdl_el.learner.estimator import (
+    agent_estimator,
+    agent_estimator_messages,
+    estimator_second_derivative,
+    estimator_second_derivative_messages,
+)
 from cdl_el.learner.rbf import agent_input, allocate_centres, lattice_factors, lattice_product
 
 #: Steps between allocation checks of a trajectory network (10 ms at dt = 1e-3).
@@ -50,28 +55,38 @@ LEADER_ROWS = 2 * LEADER_BLOCK + 1
 #   grid, inv_eta2, inv_scale2, centers   the network; in_w (and in_ptr, in_src, active in
 #              iw) the graph's CSR in-edges and the active neurons per agent
 #   W_sum      the running sum of What over the learning window; rec_*: the records
+#   held, held_A   per in-edge e, the last message delivered (sampled messages, SPEC 8);
+#              held_s: the held values at the stage; held_k: their RK4 stage derivatives
+#              (4, E, m); with the int fields edge_up (unused here: the channel's view),
+#              deliver (this exchange's deliveries), last_rx (step of the last delivery,
+#              -1: none) and use (the edges in the law this step)
 _FLOAT_FIELDS = (
     "x", "k0", "k1", "k2", "k3", "xs", "noise", "meas", "tau", "S", "S_full", "G", "rk", "e",
     "r", "y", "dxhat", "d2xhat", "z",
     "par", "K", "Gam", "A0", "chi", "grid", "inv_eta2", "inv_scale2", "centers", "in_w", "W_sum",
+    "held", "held_A", "held_s", "held_k",
     "rec_q", "rec_dq", "rec_tau", "rec_e", "rec_r", "rec_H_nn", "rec_dqr", "rec_ddqr",
     "rec_xhat1", "rec_W_norm", "rec_chi_error", "rec_A_error",
 )
-_INT_FIELDS = ("in_ptr", "in_src", "active")
+_INT_FIELDS = ("in_ptr", "in_src", "active", "deliver", "last_rx", "use")
 #: The (T, N, n) records, in field order.
 RECORDED_SIGNALS = ("q", "dq", "tau", "e", "r", "H_nn", "dqr", "ddqr", "xhat1", "W_norm")
 (F_X, F_K0, F_K1, F_K2, F_K3, F_XS, F_NOISE, F_MEAS, F_TAU, F_S, F_SFULL, F_G, F_RK, F_E, F_R,
  F_Y, F_DX, F_D2X, F_Z, F_PAR, F_K, F_GAM, F_A0, F_CHI, F_GRID, F_IETA, F_ISCALE, F_CENT, F_INW,
- F_WSUM, F_RQ, F_RDQ, F_RTAU, F_RE, F_RR, F_RH, F_RDQR, F_RDDQR, F_RXH, F_RWN, F_RCHI,
- F_RA) = range(len(_FLOAT_FIELDS))
-J_PTR, J_SRC, J_ACT = range(len(_INT_FIELDS))
+ F_WSUM, F_HELD, F_HELD_A, F_HELD_S, F_HELD_K, F_RQ, F_RDQ, F_RTAU, F_RE, F_RR, F_RH, F_RDQR,
+ F_RDDQR, F_RXH, F_RWN, F_RCHI, F_RA) = range(len(_FLOAT_FIELDS))
+J_PTR, J_SRC, J_ACT, J_DELIVER, J_LAST_RX, J_USE = range(len(_INT_FIELDS))
 # Integer scalars at the head of iw; the kernel itself advances K_REC and N_WIN, and names
 # the first diverged agent (1-based) in BAD_AGENT.
 (I_N, I_n, I_P, I_ADAPT, I_XHAT2, I_KIND, I_REC_EVERY, I_GROW, I_BLOCK, I_K_REC, I_N_WIN,
- I_N_REC, I_PMAX, I_NODES, I_EDGES, I_SP, I_BAD_AGENT) = range(17)
+ I_N_REC, I_PMAX, I_NODES, I_EDGES, I_SP, I_BAD_AGENT, I_COMM, I_PERIOD, I_PREDICT,
+ I_TIMEOUT, I_EXCHANGE) = range(22)
 # Then the offsets of the float fields (one more: the end of the last field), and of the
 # int fields, which follow in iw.
-I_FOFF = 18
+# I_COMM: layer 1 over the channel of SPEC 8 (0: the paper's ideal network); I_PERIOD: steps
+# between exchanges (0: continuous); I_PREDICT: the "predict" hold; I_TIMEOUT: steps a held
+# value stays usable; I_EXCHANGE: set by the caller for a step at which messages go out.
+I_FOFF = 23
 I_IOFF = I_FOFF + len(_FLOAT_FIELDS) + 1
 I_HEAD = I_IOFF + len(_INT_FIELDS) + 1
 # Float scalars of the "par" field.
@@ -163,6 +178,15 @@ def _rhs(fw, iw, stage, step, kprev, kout):
             xs[k] = x[k]
     for k in range(N * n):
         ko[k] = xs[odq + k]
+    if iw[I_COMM] != 0 and iw[I_PERIOD] > 0:
+        held, held_s = _f(fw, iw, F_HELD), _f(fw, iw, F_HELD_S)
+        if c != 0.0:
+            hk = _at(fw, iw[I_FOFF + F_HELD_K] + (stage - 1) * held.size, (held.size,))
+            for k in range(held.size):
+                held_s[k] = held[k] + c * hk[k]
+        else:
+            for k in range(held.size):
+                held_s[k] = held[k]
     _measure(fw, iw, F_XS)
     for i in range(N):
         _agent(fw, iw, stage, step, kout, i)
@@ -228,8 +252,16 @@ def _agent(fw, iw, stage, step, kout, i):
     z, D = scratch[:m], scratch[m:]
     Pi = active[i]
     adapt = iw[I_ADAPT] != 0
-    agent_estimator(i, chihat, Ahat, chi0, A0, _i(iw, J_PTR), _i(iw, J_SRC),
-                    _f(fw, iw, F_INW), par[P_BETA1], par[P_BETA2], kchi, kA)
+    if iw[I_COMM] == 0:
+        agent_estimator(i, chihat, Ahat, chi0, A0, _i(iw, J_PTR), _i(iw, J_SRC),
+                        _f(fw, iw, F_INW), par[P_BETA1], par[P_BETA2], kchi, kA)
+    else:
+        E = iw[I_EDGES]
+        agent_estimator_messages(
+            i, chihat, Ahat, chi0, A0, _i(iw, J_PTR), _i(iw, J_SRC), _f(fw, iw, F_INW),
+            par[P_BETA1], par[P_BETA2], _i(iw, J_USE), iw[I_PERIOD] > 0, iw[I_PREDICT] != 0,
+            _at(fw, iw[I_FOFF + F_HELD_S], (E, m)), _at(fw, iw[I_FOFF + F_HELD_A], (E, m, m)),
+            kchi, kA, _at(fw, iw[I_FOFF + F_HELD_K] + stage * E * m, (E, m)))
     if iw[I_KIND] == 0:
         agent_input(i, q, dq, z)
         oS = iw[I_FOFF + F_S]
@@ -397,8 +429,16 @@ def _record(fw, iw, step) -> bool:
                 s += A0[a, b] * chi0[b]
             dchi0[a] = s
         kA = _at(fw, iw[I_FOFF + F_K0] + oA, (N, m, m))
-        estimator_second_derivative(chihat, Ahat, dxhat, kA, dchi0, _i(iw, J_PTR),
-                                    _i(iw, J_SRC), _f(fw, iw, F_INW), par[P_BETA1], d2xhat)
+        if iw[I_COMM] == 0:
+            estimator_second_derivative(chihat, Ahat, dxhat, kA, dchi0, _i(iw, J_PTR),
+                                        _i(iw, J_SRC), _f(fw, iw, F_INW), par[P_BETA1],
+                                        d2xhat)
+        else:
+            E = iw[I_EDGES]
+            estimator_second_derivative_messages(
+                chihat, Ahat, dxhat, kA, dchi0, _i(iw, J_PTR), _i(iw, J_SRC),
+                _f(fw, iw, F_INW), par[P_BETA1], _i(iw, J_USE), iw[I_PERIOD] > 0,
+                _at(fw, iw[I_FOFF + F_HELD_K], (E, m)), d2xhat)
     size = N * n
     lo = kr * size
     for dst_id, src_id in ((F_RQ, F_X), (F_RTAU, F_TAU), (F_RE, F_E), (F_RR, F_R), (F_RH, F_Y)):
@@ -448,6 +488,42 @@ def _record(fw, iw, step) -> bool:
 
 
 @njit(cache=True)
+def _messages(fw, iw, step):
+    """At the start of a step (the state at t = step h): this exchange's deliveries (when
+    I_EXCHANGE is set, per the ``deliver`` mask the channel drew), then the edges the law
+    uses this step: with continuous messages those the channel has up (``use``, written
+    by the caller), with sampled ones those whose held value is at most I_TIMEOUT steps
+    old."""
+    N, n = iw[I_N], iw[I_n]
+    m = 2 * n
+    E = iw[I_EDGES]
+    if iw[I_PERIOD] == 0:
+        return
+    use, last = _i(iw, J_USE), _i(iw, J_LAST_RX)
+    if iw[I_EXCHANGE] != 0:
+        deliver, src = _i(iw, J_DELIVER), _i(iw, J_SRC)
+        ox = iw[I_FOFF + F_X]
+        _, och, oA, _ = state_offsets(N, n)
+        held = _at(fw, iw[I_FOFF + F_HELD], (E, m))
+        held_A = _at(fw, iw[I_FOFF + F_HELD_A], (E, m, m))
+        chihat = _at(fw, ox + och, (N, m))
+        Ahat = _at(fw, ox + oA, (N, m, m))
+        chi0 = _at(fw, iw[I_FOFF + F_CHI] + 2 * (step - iw[I_BLOCK]) * m, (m,))
+        A0 = _at(fw, iw[I_FOFF + F_A0], (m, m))
+        for e in range(E):
+            if deliver[e] == 0:
+                continue
+            j = src[e]
+            for a in range(m):
+                held[e, a] = chi0[a] if j == 0 else chihat[j - 1, a]
+                for b in range(m):
+                    held_A[e, a, b] = A0[a, b] if j == 0 else Ahat[j - 1, a, b]
+            last[e] = step
+    for e in range(E):
+        use[e] = 1 if last[e] >= 0 and step - last[e] <= iw[I_TIMEOUT] else 0
+
+
+@njit(cache=True)
 def stage_kernel(fw, iw, acc, stage, step) -> int:
     """Everything one RK4 stage needs besides the plant, for every agent.
 
@@ -471,6 +547,14 @@ def stage_kernel(fw, iw, acc, stage, step) -> int:
                 x[k] += w * (k0[k] + 2.0 * k1[k] + 2.0 * k2[k] + k3[k])
             if iw[I_ADAPT] != 0:
                 _advance_weights(fw, iw)
+            if iw[I_COMM] != 0 and iw[I_PERIOD] > 0 and iw[I_PREDICT] != 0:
+                held = _f(fw, iw, F_HELD)
+                E_m = held.size
+                hk = _at(fw, iw[I_FOFF + F_HELD_K], (4, E_m))
+                for k in range(E_m):
+                    held[k] += w * (hk[0, k] + 2.0 * hk[1, k] + 2.0 * hk[2, k] + hk[3, k])
+        if iw[I_COMM] != 0:
+            _messages(fw, iw, step)
         if iw[I_GROW] != 0 and step % ALLOCATE_EVERY == 0:
             # Centres go where the controller sees the arm (its measured Z).
             _measure(fw, iw, F_X)
@@ -552,6 +636,8 @@ def workspace_sizes(N: int, n: int, P: int, *, lattice: bool, grid_size: int, pm
         "chi": leader_rows * m, "grid": grid_size if lattice else m,
         "inv_eta2": m, "inv_scale2": m, "centers": N * pmax * m, "in_w": edges,
         "W_sum": N * n * P,
+        "held": edges * m, "held_A": edges * m * m, "held_s": edges * m,
+        "held_k": 4 * edges * m,
         **{f"rec_{k}": rec for k in RECORDED_SIGNALS},
         "rec_chi_error": n_rec * N, "rec_A_error": n_rec * N,
     }
@@ -568,11 +654,14 @@ def workspace_bytes(sizes: dict[str, int]) -> tuple[int, int]:
 def build_workspace(x0: NDArray, N: int, n: int, P: int, *, h: float, gains, network, graph,
                     A0: NDArray, centers: NDArray, active: NDArray, adapt: bool,
                     record_every: int, n_rec: int, window: tuple[float, float], bound: float,
-                    leader_rows: int) -> Workspace:
+                    leader_rows: int,
+                    messages: tuple[int, bool, int] | None = None) -> Workspace:
     """The workspace of one run: initial state ``x0``, the gains and network design
     (:class:`~cdl_el.learner.gains.Gains`, a lattice or trajectory network), the graph's
     CSR in-edges, the initial centres (N, Pmax, 2n) and active counts, and room for ``n_rec``
-    records and ``leader_rows`` leader states."""
+    records and ``leader_rows`` leader states. ``messages``: (steps between exchanges, 0 for
+    continuous; the "predict" hold; steps a held value stays usable) for layer 1 over an
+    imperfect network (SPEC 8); None: the paper's ideal one."""
     g, net = gains, network
     m = 2 * n
     kind = 0 if net.kind == "lattice" else 1
@@ -602,13 +691,20 @@ def build_workspace(x0: NDArray, N: int, n: int, P: int, *, h: float, gains, net
     for key, value in floats.items():
         if not np.isscalar(value) and not isinstance(value, tuple):
             assert np.size(value) == sizes[key], (key, np.size(value), sizes[key])
-    ints = {"in_ptr": graph.in_ptr, "in_src": graph.in_src, "active": active}
+    E = graph.in_src.size
+    ints = {"in_ptr": graph.in_ptr, "in_src": graph.in_src, "active": active,
+            "deliver": np.zeros(E, dtype=np.int64), "last_rx": np.full(E, -1, dtype=np.int64),
+            "use": np.ones(E, dtype=np.int64)}
     fw, iw, fv, iv = pack_workspace(floats, ints)
     iw[[I_N, I_n, I_P, I_ADAPT, I_XHAT2, I_KIND, I_REC_EVERY, I_GROW, I_N_REC, I_PMAX,
        I_NODES, I_EDGES, I_SP]] = (
         N, n, P, int(adapt), int(g.use_xhat2), kind, record_every,
         int(kind == 1 and net.allocate and adapt), n_rec, centers.shape[1],
         grid.shape[1], graph.in_src.size, SP)
+    if messages is not None:
+        period, predict, timeout = messages
+        iw[[I_COMM, I_PERIOD, I_PREDICT, I_TIMEOUT]] = (1, int(period), int(predict),
+                                                        int(timeout))
     return Workspace(fw, iw, fv, iv)
 
 

@@ -30,6 +30,7 @@ import numpy as np
 from numpy.typing import NDArray
 from threadpoolctl import threadpool_limits
 
+from cdl_el.communication import Channel
 from cdl_el.config import learning_window
 from cdl_el.graph import Graph
 from cdl_el.leader import Leader
@@ -148,6 +149,7 @@ class ClosedLoop:
         timeline: list[tuple[int, Callable[[], None]]] | None = None,
         leakage_off_at: float | None = None,
         noise: SensorNoise | None = None,
+        channel: Channel | None = None,
     ) -> SimulationResult:
         """Integrate for ``duration`` seconds; see :class:`SimulationResult`.
 
@@ -168,6 +170,9 @@ class ClosedLoop:
                 consolidation`), where the leakage's ridge bias would remain in the model.
             noise: The sensors' errors (drawn once per step, before its first stage); the
                 controller sees q + n_q, q' + n_dq, the plant integrates the true state.
+            channel: Layer 1's messages over an imperfect network (SPEC 8): which edges are
+                up and which deliver, decided per step before its first stage (after the
+                timeline's actions of that step); None: the paper's ideal network.
         """
         N, n, P, m = self.N, self.n, self.P, self.m
         g, net, graph = self.gains, self.network, self.graph
@@ -179,7 +184,10 @@ class ClosedLoop:
             self.x0, N, n, P, h=dt, gains=g, network=net, graph=graph, A0=self.leader.A0,
             centers=self.centers, active=self.active, adapt=self.adapt,
             record_every=record_every, n_rec=n_rec, window=window, bound=divergence_bound,
-            leader_rows=kn.LEADER_ROWS)
+            leader_rows=kn.LEADER_ROWS,
+            messages=None if channel is None else (
+                channel.config.period_steps, channel.config.predict,
+                channel.config.timeout_steps))
         fw, iw, fv, iv = ws.fw, ws.iw, ws.floats, ws.ints
         kind = iw[kn.I_KIND]
         x = fv["x"]
@@ -191,6 +199,11 @@ class ClosedLoop:
         kernel = kn.stage_kernel
         noise_now = fv["noise"]
         draw = noise.draw if noise is not None else None
+        if channel is not None:
+            use, deliver = iv["use"], iv["deliver"]
+            continuous = channel.config.period_steps == 0
+            channel.now = 0
+            channel.update(0)
         acc = np.zeros(N * n)
         block_start, block_rows = 0, 0
         started = time.perf_counter()
@@ -213,8 +226,22 @@ class ClosedLoop:
                     block_rows = 2 * min(kn.LEADER_BLOCK, steps - step + 1) + 1
                     chi[:block_rows] = self.leader.states_on_grid(step * dt, 0.5 * dt, block_rows)
                     iw[kn.I_BLOCK] = step
+                if channel is not None:
+                    channel.now = step
+                    if channel.schedule_switches(step):
+                        channel.update(step)
                 while pending and pending[0][0] <= step:
                     pending.pop(0)[1]()
+                if channel is not None:
+                    if continuous:
+                        if channel.changed:
+                            use[:] = channel.up
+                            channel.changed = False
+                    elif channel.exchange_now(step):
+                        deliver[:] = channel.deliveries(step)
+                        iw[kn.I_EXCHANGE] = 1
+                    else:
+                        iw[kn.I_EXCHANGE] = 0
                 if draw is not None:
                     draw(noise_now)
                 code = kernel(fw, iw, acc, 0, step)
@@ -261,7 +288,8 @@ class ClosedLoop:
             W_bar=(W_sum / n_window).transpose(0, 2, 1).copy() if n_window else None,
             window=(float(window[0]), float(window[1])), window_samples=n_window,
             status=status, message=message, wall_time=wall, steps=step,
-            extra={"centers": [centers[i, : active[i]].copy() for i in range(N)]
+            extra={"channel": channel,
+                   "centers": [centers[i, : active[i]].copy() for i in range(N)]
                    if kind else None, "active": active.copy(),
                    # Memory of the state and per-step buffers (linear in N), records apart.
                    "state_bytes": int(fw.nbytes + iw.nbytes - sum(

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from cdl_el.communication import Channel
 from cdl_el.graph import Graph
 from cdl_el.leader import Leader
 from cdl_el.learner.gains import Gains
@@ -35,6 +36,32 @@ def estimator_matrix_rhs(Ahat, A0, adjacency, beta2):
     nodes = np.concatenate([A0[None], Ahat])
     consensus = np.einsum("ij,jab->iab", adjacency, nodes)
     return beta2 * (consensus - adjacency.sum(axis=1)[:, None, None] * Ahat)
+
+
+def estimator_rhs_messages(chihat, Ahat, chi0, A0, graph, use, held, held_A, beta1, beta2,
+                           sampled, predict):
+    """SPEC 8: the estimator law over the edges in use (``use``, in the graph's CSR in-edge
+    order), each with its source's current state (continuous) or the value held from its
+    last delivery (sampled); returns (chihat', Ahat', held'), held' = Ahat_i held (predict)
+    or 0 (zero-order hold)."""
+    dchihat = np.einsum("iab,ib->ia", Ahat, chihat)
+    dAhat = np.zeros_like(Ahat)
+    dheld = np.zeros_like(held) if held is not None else None
+    for e, (j, i, w) in enumerate(zip(graph.in_src, graph.in_dst, graph.in_weight,
+                                      strict=True)):
+        if sampled and predict:
+            dheld[e] = Ahat[i - 1] @ held[e]
+        if not use[e]:
+            continue
+        if sampled:
+            src, src_A = held[e], held_A[e]
+        elif j == 0:
+            src, src_A = chi0, A0
+        else:
+            src, src_A = chihat[j - 1], Ahat[j - 1]
+        dchihat[i - 1] += beta1 * w * (src - chihat[i - 1])
+        dAhat[i - 1] += beta2 * w * (src_A - Ahat[i - 1])
+    return dchihat, dAhat, dheld
 
 
 def tracking_error(q, chihat, n):
@@ -86,12 +113,15 @@ def simulate(plant: Plant, leader: Leader, graph: Graph, network: LatticeRBF, ga
              q0: NDArray, dq0: NDArray, duration: float, dt: float = 1e-3,
              record_every: int = 10, adapt: bool = True,
              W0: NDArray | None = None, noise: SensorNoise | None = None,
-             chihat0: NDArray | None = None) -> ReferenceResult:
+             chihat0: NDArray | None = None, channel: Channel | None = None,
+             timeline: list | None = None) -> ReferenceResult:
     """RK4 of the closed loop; records t, q, dq every ``record_every`` steps.
 
     ``W0`` (N, P, n) are the initial weights (default zeros); ``adapt = False`` freezes
     them (reuse of a learned model). ``noise``: the controller sees q + n_q, q' + n_dq,
     one draw per step held over its stages. ``chihat0``: initial estimates (default 0).
+    ``channel``: layer 1's messages (SPEC 8), with ``timeline``'s (step, action) pairs
+    acting on it (graph events) at the start of their steps.
     The environment, friction and torque limits are the plant's
     (:meth:`~cdl_el.world.plant.Plant.acceleration_per_agent`)."""
     N, n = plant.N, plant.n
@@ -108,11 +138,25 @@ def simulate(plant: Plant, leader: Leader, graph: Graph, network: LatticeRBF, ga
     }
 
     sensed = np.zeros(2 * N * n)  # this step's sensor errors
+    sampled = channel is not None and channel.config.period_steps > 0
+    E = len(graph.in_src)
+    if sampled:
+        state["held"] = np.zeros((E, m))
+        held_A = np.zeros((E, m, m))
+        last_rx = np.full(E, -1)
+    use = np.ones(E, dtype=bool)
 
     def rhs(t, s):
         chi0 = leader.state(t)
-        dchihat = estimator_state_rhs(s["chihat"], s["Ahat"], chi0, adjacency, gains.beta1)
-        dAhat = estimator_matrix_rhs(s["Ahat"], leader.A0, adjacency, gains.beta2)
+        if channel is None:
+            dchihat = estimator_state_rhs(s["chihat"], s["Ahat"], chi0, adjacency,
+                                          gains.beta1)
+            dAhat = estimator_matrix_rhs(s["Ahat"], leader.A0, adjacency, gains.beta2)
+        else:
+            dchihat, dAhat, dheld = estimator_rhs_messages(
+                s["chihat"], s["Ahat"], chi0, leader.A0, graph, use, s.get("held"),
+                held_A if sampled else None, gains.beta1, gains.beta2, sampled,
+                channel.config.predict)
         q_meas = s["q"] + sensed[: N * n].reshape(N, n)
         dq_meas = s["dq"] + sensed[N * n :].reshape(N, n)
         e = tracking_error(q_meas, s["chihat"], n)
@@ -122,7 +166,10 @@ def simulate(plant: Plant, leader: Leader, graph: Graph, network: LatticeRBF, ga
         tau = control_torque(s["W"], S, r, K)
         dW = weight_rhs(s["W"], S, r, gains.Gamma, gains.sigma) if adapt else 0 * s["W"]
         ddq = plant_acceleration(plant, s["q"], s["dq"], tau)
-        return {"q": s["dq"], "dq": ddq, "chihat": dchihat, "Ahat": dAhat, "W": dW}
+        out = {"q": s["dq"], "dq": ddq, "chihat": dchihat, "Ahat": dAhat, "W": dW}
+        if sampled:
+            out["held"] = dheld
+        return out
 
     def add(s, k, h):
         return {key: s[key] + h * k[key] for key in s}
@@ -130,8 +177,31 @@ def simulate(plant: Plant, leader: Leader, graph: Graph, network: LatticeRBF, ga
     steps = int(round(duration / dt))
     ts, qs, dqs = [], [], []
     started = time.perf_counter()
+    pending = list(timeline or [])
+    if channel is not None:
+        channel.now = 0
+        channel.update(0)
     for step in range(steps + 1):
         t = step * dt
+        if channel is not None:
+            channel.now = step
+            if channel.schedule_switches(step):
+                channel.update(step)
+        while pending and pending[0][0] <= step:
+            pending.pop(0)[1]()
+        if channel is not None:
+            if not sampled:
+                use[:] = channel.up
+            else:
+                if channel.exchange_now(step):
+                    deliver = channel.deliveries(step)
+                    for e in np.nonzero(deliver)[0]:
+                        j = graph.in_src[e]
+                        state["held"][e] = (leader.state(t) if j == 0
+                                            else state["chihat"][j - 1])
+                        held_A[e] = leader.A0 if j == 0 else state["Ahat"][j - 1]
+                        last_rx[e] = step
+                use[:] = (last_rx >= 0) & (step - last_rx <= channel.config.timeout_steps)
         if step % record_every == 0:
             ts.append(t)
             qs.append(state["q"].copy())
