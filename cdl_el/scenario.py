@@ -17,8 +17,8 @@ from numpy.typing import NDArray
 
 from cdl_el import config as config_mod
 from cdl_el import design
-from cdl_el.config import AUTO
 from cdl_el.communication import Channel, build_channel, check_graph_events
+from cdl_el.config import AUTO
 from cdl_el.errors import ConfigError, GraphError
 from cdl_el.events import GRAPH_KINDS, event_steps
 from cdl_el.graph import Graph, default_edges

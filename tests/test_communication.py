@@ -11,7 +11,6 @@ import numpy as np
 import pytest
 
 import cdl_el
-from cdl_el import config
 from cdl_el.app.cli import main
 from cdl_el.communication import Channel, settings
 from cdl_el.graph import Graph, paper_tree_edges
