@@ -57,7 +57,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--jobs", type=int, default=2, help="runs at a time (default 2)")
     p.add_argument("--plot", type=Path, help="write the figure here (PNG)")
     p.add_argument("--json", type=Path, help="write the rows here")
+    p.add_argument("--replot", type=Path, metavar="JSON",
+                   help="only draw --plot from rows an earlier --json wrote")
     args = p.parse_args(argv)
+    if args.replot is not None:
+        _plot(json.loads(args.replot.read_text()), args.plot or Path("communication.png"))
+        return 0
     cases = ([{"sweep": "loss", "period": 0.01, "loss": x, "hold": h}
               for h in HOLDS for x in LOSSES]
              + [{"sweep": "period", "period": x, "loss": 0.0, "hold": h}
@@ -66,7 +71,7 @@ def main(argv: list[str] | None = None) -> int:
         rows = list(pool.map(run_case, cases))
 
     def fmt(v: float | None, spec: str) -> str:
-        return "never" if v is None else format(v, spec)
+        return "never" if v is None else format(v, spec) + " s"
 
     for sweep, label in (("loss", "packet loss (period 10 ms)"),
                          ("period", "exchange period (no loss)")):
@@ -77,7 +82,7 @@ def main(argv: list[str] | None = None) -> int:
             if r["sweep"] != sweep:
                 continue
             x = f"{r['loss']:g}" if sweep == "loss" else f"{1000 * r['period']:g} ms"
-            print(f"| {x} | {r['hold']} | {fmt(r['settling_time'], '.1f')} s | "
+            print(f"| {x} | {r['hold']} | {fmt(r['settling_time'], '.1f')} | "
                   f"{r['floor']:.1e} | {r['tracking_after_100s']:.4f} rad | "
                   f"{100 * r['learned_max']:.2f} % |")
     if args.json:
@@ -109,7 +114,11 @@ def _plot(rows: list[dict], path: Path) -> None:
             ax.grid(alpha=0.3)
             if sweep == "period":
                 ax.set_xscale("log")
-        axes[0, col].set_ylabel("estimator settling time [s]\n(missing: never below 1e-3)")
+        axes[0, col].set_ylabel("estimator settling time [s]")
+        axes[0, col].set_ylim(0, 1.3 * max(r["settling_time"] or 0 for r in rows))
+        axes[0, col].text(0.5, 0.12, "zero_order: never below 1e-3 (its floor, below)",
+                          transform=axes[0, col].transAxes, ha="center", color="tab:red",
+                          fontsize=9)
         axes[1, col].set_ylabel("estimator error floor, last third")
         axes[1, col].axhline(1e-3, color="0.4", lw=0.8, ls=":", label="settling threshold")
         axes[0, col].legend(fontsize=8)
