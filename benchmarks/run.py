@@ -3,6 +3,7 @@
     python benchmarks/run.py                 # everything (about 3 minutes on 2 cores)
     python benchmarks/run.py --quick         # shorter runs, for a smoke test
     python benchmarks/run.py --json out.json
+    python benchmarks/run.py --sweep         # a study on Dask against the same runs in a row
 
 Every case runs in its own subprocess, so its peak resident memory is its own; "state"
 is the simulator's own memory for the state and per-step buffers, records apart. Speed
@@ -212,8 +213,40 @@ def table(rows: list[dict], ref_us: float | None) -> str:
     return "\n".join(lines)
 
 
+#: The study of the sweep benchmark: 8 paper-length cases (300 s each).
+SWEEP_GRID = ("controller.lambda", "1.5,2,2.5,3")
+SWEEP_SEEDS = (0, 1)
+
+
+def sweep_benchmark() -> dict:
+    """8 paper-length cases (the paper scenario, 300 s, lambda x seed with heterogeneity
+    0.1, figures included) as ``cdl-el run`` one after the other, then as one ``cdl-el
+    sweep`` on the default local cluster (one worker per core); wall times and their
+    ratio, measured in this session."""
+    key, values = SWEEP_GRID
+    common = ["--heterogeneity", "0.1", "--quiet"]
+    with tempfile.TemporaryDirectory() as tmp:
+        started = time.perf_counter()
+        for value in values.split(","):
+            for seed in SWEEP_SEEDS:
+                subprocess.run([sys.executable, "-m", "cdl_el", "--set", f"{key}={value}",
+                                "--seed", str(seed), "--out", f"{tmp}/run-{value}-{seed}",
+                                *common], check=True, cwd=tmp)
+        serial = time.perf_counter() - started
+        started = time.perf_counter()
+        subprocess.run([sys.executable, "-m", "cdl_el", "sweep", "--grid", f"{key}={values}",
+                        "--seeds", ",".join(map(str, SWEEP_SEEDS)), "--out", f"{tmp}/study",
+                        *common], check=True, cwd=tmp)
+        study = time.perf_counter() - started
+    n = len(values.split(",")) * len(SWEEP_SEEDS)
+    return {"cases": n, "serial_s": serial, "sweep_s": study, "ratio": study / serial,
+            "workers": __import__("os").cpu_count()}
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description="cdl-el benchmark suite")
+    p.add_argument("--sweep", action="store_true",
+                   help="only the study benchmark: 8 paper-length cases, serial vs Dask")
     p.add_argument("--quick", action="store_true", help="a tenth of the simulated time")
     p.add_argument("--json", type=Path, help="also write the results here")
     p.add_argument("--only", help="comma-separated case names")
@@ -221,6 +254,16 @@ def main() -> None:
     args = p.parse_args()
     if args.worker:
         print(json.dumps(_worker(json.loads(args.worker))))
+        return
+    if args.sweep:
+        r = sweep_benchmark()
+        print(f"| {r['cases']} paper-length cases | one after the other (cdl-el run) | "
+              f"cdl-el sweep, local cluster of {r['workers']} workers | ratio |")
+        print("|---|---|---|---|")
+        print(f"| wall time | {r['serial_s']:.1f} s | {r['sweep_s']:.1f} s | "
+              f"{r['ratio']:.2f} |")
+        if args.json:
+            args.json.write_text(json.dumps(r, indent=2) + "\n")
         return
     with tempfile.TemporaryDirectory() as tmp:
         todo = cases(args.quick, str(Path(tmp) / "paper_q.npy"))

@@ -6,6 +6,7 @@ The Python API (the CLI is a thin layer over it)::
     run = cdl_el.run("paper_2dof", duration=20)      # -> cdl_el.Run
     H = run.models[0].predict(q, dq)                  # the learned dynamics of agent 1
     again = cdl_el.load_run(run.path)
+    study = cdl_el.sweep(grid={"controller.lambda": [1, 2]}, seeds=[0, 1])   # on Dask
 
 Packages by role; data flows one way: config -> world (robots, plant) -> leader/graph ->
 learner (layer 1, layer 2, RBF networks, learned models, kernels) -> simulation -> results
@@ -31,12 +32,14 @@ from cdl_el.errors import (
 if TYPE_CHECKING:
     from cdl_el.api import Run, RunOptions, load_run, run
     from cdl_el.learner.learned import LearnedModel
+    from cdl_el.study import Sweep, sweep
 
 __version__ = "0.1.0"
 
 #: Public names loaded on first use (module that defines them).
 _LAZY = {"run": "cdl_el.api", "load_run": "cdl_el.api", "Run": "cdl_el.api",
-         "RunOptions": "cdl_el.api", "LearnedModel": "cdl_el.learner.learned"}
+         "RunOptions": "cdl_el.api", "LearnedModel": "cdl_el.learner.learned",
+         "sweep": "cdl_el.study", "Sweep": "cdl_el.study"}
 
 
 def __getattr__(name: str) -> Any:
@@ -60,7 +63,9 @@ __all__ = [
     "Run",
     "RunDirectoryError",
     "RunOptions",
+    "Sweep",
     "__version__",
     "load_run",
     "run",
+    "sweep",
 ]

@@ -213,15 +213,23 @@ def console_progress() -> Callable[[float, float], None]:
     return progress
 
 
-def prepare(options: RunOptions) -> Scenario:
-    """The validated scenario of ``options`` (config, CLI options, arm, reuse), every
-    default and "auto" value resolved; nothing is run or written."""
+def validated_config(options: RunOptions) -> dict[str, Any]:
+    """The config of ``options`` (config, CLI options, arm, reuse) checked against the
+    schema, every default filled in, before the robots are loaded and "auto" values
+    designed."""
     from cdl_el import config as config_mod
-    from cdl_el.scenario import build
 
     raw, base_dir = _raw_config(options)
     _apply_options(raw, options)
-    return build(config_mod.validate(raw, base_dir=base_dir))
+    return config_mod.validate(raw, base_dir=base_dir)
+
+
+def prepare(options: RunOptions) -> Scenario:
+    """The validated scenario of ``options`` (config, CLI options, arm, reuse), every
+    default and "auto" value resolved; nothing is run or written."""
+    from cdl_el.scenario import build
+
+    return build(validated_config(options))
 
 
 def execute(options: RunOptions, scenario: Scenario | None = None, *,

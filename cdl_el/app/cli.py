@@ -21,7 +21,7 @@ from cdl_el import __version__
 from cdl_el.api import RunOptions
 from cdl_el.errors import CdlError, ConfigError
 
-VERBS = ("run", "robots", "configs", "play")
+VERBS = ("run", "sweep", "robots", "configs", "play")
 
 EXIT_CODES = """exit codes:
   0    the run completed (and tracks, when it is long enough to judge)
@@ -33,25 +33,15 @@ EXIT_CODES = """exit codes:
 EXIT_OK, EXIT_INPUT, EXIT_DIVERGED, EXIT_NOT_CONVERGED, EXIT_INTERRUPTED = 0, 2, 3, 4, 130
 
 
-def _run_parser() -> argparse.ArgumentParser:
-    from cdl_el.config import bundled_scenarios
-
-    p = argparse.ArgumentParser(
-        prog="cdl-el",
-        description="Composite distributed learning and synchronization of robot-arm networks.",
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-        epilog="verbs:\n  run (default)   run a scenario\n  robots          the example-robot-"
-               "data arms that load\n  configs         the bundled scenarios\n  play RUN_DIR"
-               "    browser playback ('cdl-el play --help')\n\nbundled scenarios: "
-               + ", ".join(bundled_scenarios()) + "\n\n" + EXIT_CODES,
-    )
+def _case_arguments(p: argparse.ArgumentParser, out_help: str) -> None:
+    """The options of one run that ``run`` and ``sweep`` share (a sweep applies them to
+    every case)."""
     p.add_argument("config", nargs="?", default=None,
                    help="scenario TOML file or bundled scenario name (default: paper_2dof)")
     p.add_argument("--duration", type=float, metavar="SECONDS",
                    help="simulated time [s] (default: the config's simulation.duration; 300 for "
                         "the paper)")
-    p.add_argument("--out", type=Path, metavar="DIR",
-                   help="run directory (default: runs/<scenario>-<timestamp>)")
+    p.add_argument("--out", type=Path, metavar="DIR", help=out_help)
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
                    help="override a config key, e.g. --set controller.lambda=4 (repeatable)")
     p.add_argument("--urdf", type=Path, metavar="PATH", help="use N copies of this arm")
@@ -68,20 +58,36 @@ def _run_parser() -> argparse.ArgumentParser:
     p.add_argument("--environment", metavar="WORLD",
                    help="air (default), space (g = 0) or underwater (buoyancy and drag); "
                         "the environment.* keys refine it (SPEC section 7)")
+    p.add_argument("--controller", choices=("adaptive", "pd"), default=None,
+                   help="'pd': the PD-only baseline (What = 0, no adaptation); default: "
+                        "adaptive")
+    p.add_argument("--no-figures", action="store_true", help="skip writing figures/")
+    p.add_argument("--quiet", action="store_true", help="no progress bar and no summary")
+    p.add_argument("--debug", action="store_true",
+                   help="show the traceback of an error instead of the one-line message")
+
+
+def _run_parser() -> argparse.ArgumentParser:
+    from cdl_el.config import bundled_scenarios
+
+    p = argparse.ArgumentParser(
+        prog="cdl-el",
+        description="Composite distributed learning and synchronization of robot-arm networks.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="verbs:\n  run (default)   run a scenario\n  sweep           a study over "
+               "grids and seeds ('cdl-el sweep --help')\n  robots          the example-robot-"
+               "data arms that load\n  configs         the bundled scenarios\n  play RUN_DIR"
+               "    browser playback ('cdl-el play --help')\n\nbundled scenarios: "
+               + ", ".join(bundled_scenarios()) + "\n\n" + EXIT_CODES,
+    )
+    _case_arguments(p, out_help="run directory (default: runs/<scenario>-<timestamp>)")
     p.add_argument("--seed", type=int, metavar="S",
                    help="seed of every random draw (default: the config's simulation.seed, 0)")
     p.add_argument("--reuse", type=Path, metavar="RUN_DIR",
                    help="rerun that run's scenario with its learned models, weights frozen "
                         "(other options still override)")
-    p.add_argument("--controller", choices=("adaptive", "pd"), default=None,
-                   help="'pd': the PD-only baseline (What = 0, no adaptation); default: "
-                        "adaptive")
-    p.add_argument("--no-figures", action="store_true", help="skip writing figures/")
     p.add_argument("--view", action="store_true",
                    help="stream the simulation live into a meshcat viewer (prints its URL)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar and no summary")
-    p.add_argument("--debug", action="store_true",
-                   help="show the traceback of an error instead of the one-line message")
     p.add_argument("--version", action="version", version=f"cdl-el {__version__}")
     return p
 
@@ -326,6 +332,81 @@ def summary_table(metrics: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def sweep_command(argv: list[str]) -> int:
+    """``cdl-el sweep``: the Cartesian product of ``--grid`` values and ``--seeds`` on Dask
+    (:mod:`cdl_el.study`); exit 0 when every case completed, 4 when some did not track or
+    failed (each is a row with its status), 130 when interrupted."""
+    p = argparse.ArgumentParser(
+        prog="cdl-el sweep",
+        description="A study: one run per combination of --grid values and seeds, on a Dask "
+                    "cluster (a local one by default); resumable.",
+        epilog="example: cdl-el sweep --grid controller.lambda=1,2,4 --grid "
+               "controller.sigma=0.001,0.01 --seeds 0..4 --duration 100 --out runs/study")
+    _case_arguments(p, out_help="study directory (default: sweeps/<scenario>-<grid hash>, "
+                                "the same for the same sweep, so rerunning resumes it)")
+    p.add_argument("--grid", action="append", default=[], metavar="KEY=V1,V2,...",
+                   help="a config key and its values (TOML; repeatable: the cases are the "
+                        "product)")
+    p.add_argument("--seeds", default="0", metavar="0,1,2|0..9",
+                   help="simulation.seed of each case (default 0)")
+    p.add_argument("--workers", type=int, metavar="N",
+                   help="local cluster: N process workers (default: one per core)")
+    p.add_argument("--scheduler", metavar="ADDRESS",
+                   help="a running Dask scheduler (tcp://host:port) instead of a local cluster")
+    args = p.parse_args(argv)
+    from cdl_el import study as sweep_mod
+
+    grid = sweep_mod.parse_grid(args.grid)
+    seeds = sweep_mod.parse_seeds(args.seeds)
+    sweep_mod.check_grid_keys(grid)
+    if args.workers is not None and args.workers < 1:
+        raise ConfigError("--workers", f"must be >= 1, got {args.workers}")
+    if args.workers is not None and args.scheduler is not None:
+        raise ConfigError("--workers", "sizes the local cluster; with --scheduler the "
+                                       "cluster has its own workers")
+    base = options_from(argparse.Namespace(**{**vars(args), "seed": None, "reuse": None}))
+    out = args.out if args.out is not None else sweep_mod.default_out(base, grid, seeds)
+    bar = None
+    if not args.quiet:
+        from tqdm import tqdm
+
+        def progress(done: int, total: int) -> None:
+            nonlocal bar
+            if bar is None:
+                bar = tqdm(total=total, unit="case", file=sys.stderr)
+            bar.n = done
+            bar.refresh()
+    else:
+        progress = None
+    try:
+        study = sweep_mod.execute_sweep(
+            base, grid, seeds, out, workers=args.workers, scheduler=args.scheduler,
+            progress=progress, announce=None if args.quiet else (
+                lambda line: print(line, file=sys.stderr, flush=True)))
+    finally:
+        if bar is not None:
+            bar.close()
+    table = study.results
+    counts = table["status"].value_counts().to_dict()
+    skipped = int(table["skipped"].fillna(False).astype(bool).sum())
+    if not args.quiet:
+        print(f"{len(table)} cases: " + ", ".join(f"{v} {k}" for k, v in counts.items())
+              + (f" ({skipped} already done, skipped)" if skipped else ""))
+        print(f"results: {out / 'results.csv'}, {out / 'results.parquet'}; figures: "
+              f"{out / 'figures'}")
+    if study.interrupted:
+        sys.stderr.write(f"cdl-el: sweep interrupted; the table in {out} lists every case "
+                         "(the unfinished as 'interrupted'); rerun the command to resume\n")
+        return EXIT_INTERRUPTED
+    bad = table[table["status"] != "completed"]
+    if len(bad):
+        first = bad.iloc[0]
+        sys.stderr.write(f"cdl-el: {len(bad)} of {len(table)} cases did not complete; first: "
+                         f"{first['case']}: {first['message']}\n")
+        return EXIT_NOT_CONVERGED
+    return EXIT_OK
+
+
 def configs_command(argv: list[str]) -> int:
     """``cdl-el configs``: the bundled scenarios and what they are."""
     p = argparse.ArgumentParser(prog="cdl-el configs",
@@ -376,6 +457,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         if verb == "run":
             args = _run_parser().parse_args(argv)
             return run(args)
+        if verb == "sweep":
+            return sweep_command(argv)
         if verb == "robots":
             return robots_command(argv)
         if verb == "configs":
