@@ -504,10 +504,14 @@ def _write_figures(out: Path, table, keys: list[str]) -> None:
                 color = f"C{g % 10}"
                 ax.plot(xs, mean, "-o", color=color, label=name)
                 ax.fill_between(xs, lo, hi, color=color, alpha=0.2, lw=0)
+        # Values spanning decades (sigma, Gamma, ...) are read on a log axis.
+        decades = numeric and order and min(order) > 0 and max(order) >= 20 * min(order)
         for ax, (_, title) in zip(axes, PLOTTED, strict=True):
             ax.set(xlabel=key, title=title)
             if not numeric:
                 ax.set_xticks(range(len(order)), [str(v) for v in order])
+            elif decades:
+                ax.set_xscale("log")
             ax.grid(alpha=0.3)
             vals = np.asarray([line.get_ydata() for line in ax.get_lines()], dtype=object)
             if vals.size and all(np.all(np.asarray(v, float) > 0) for v in vals):

@@ -186,3 +186,27 @@ def test_unreachable_scheduler_is_one_line_within_10_s(tmp_path):
     assert proc.returncode == 2, proc.stderr
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and "--scheduler" in lines[0] and "tcp://127.0.0.1:9" in lines[0]
+
+
+@pytest.mark.slow
+def test_ctrl_c_leaves_a_consistent_table(tmp_path):
+    """SIGINT to a running sweep once a case has finished: exit 130, and the table lists
+    every case, the finished one completed, the rest interrupted; rerunning resumes."""
+    out = tmp_path / "study"
+    cmd = [sys.executable, "-m", "cdl_el", "sweep", "--grid",
+           "controller.lambda=1,2,3,4,5,6", "--duration", "30", "--no-figures", "--out",
+           str(out), "--quiet", "--workers", "2"]
+    proc = subprocess.Popen(cmd, cwd=tmp_path, stderr=subprocess.PIPE, text=True)
+    assert _wait(lambda: any((c / "case.json").exists() for c in (out / "cases").glob("*")),
+                 240)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    table = pd.read_csv(out / "results.csv")
+    assert len(table) == 6
+    assert set(table["status"]) <= {"completed", "interrupted"}
+    assert (table["status"] == "completed").sum() >= 1
+    assert (table["status"] == "interrupted").sum() >= 1
+    done = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr
+    assert (pd.read_csv(out / "results.csv")["status"] == "completed").all()
