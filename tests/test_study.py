@@ -113,7 +113,11 @@ def test_remote_scheduler_survives_a_killed_worker_and_resumes(tmp_path):
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     env.pop("PYTHONPATH", None)
     file = tmp_path / "scheduler.json"
-    procs = [subprocess.Popen(["dask", "scheduler", "--scheduler-file", str(file), "--port",
+    # `dask scheduler` / `dask worker`, through this interpreter (the console scripts may not
+    # be on PATH).
+    scheduler = [sys.executable, "-m", "distributed.cli.dask_scheduler"]
+    worker = [sys.executable, "-m", "distributed.cli.dask_worker"]
+    procs = [subprocess.Popen([*scheduler, "--scheduler-file", str(file), "--port",
                                "0", "--dashboard-address", ":0"], cwd=tmp_path, env=env,
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
     try:
@@ -122,7 +126,7 @@ def test_remote_scheduler_survives_a_killed_worker_and_resumes(tmp_path):
         address = json.loads(file.read_text())["address"]
         for _ in range(2):
             procs.append(subprocess.Popen(
-                ["dask", "worker", "--scheduler-file", str(file), "--nthreads", "1",
+                [*worker, "--scheduler-file", str(file), "--nthreads", "1",
                  "--no-nanny", "--dashboard-address", ":0"], cwd=tmp_path, env=env,
                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
         out = tmp_path / "study"
