@@ -311,6 +311,9 @@ def evaluate(scn: Scenario, res: SimulationResult, mode: str) -> Evaluation:
         "simulated_time": float(res.t[-1]) if len(res.t) else 0.0,
         "steps": res.steps,
         "wall_time_s": res.wall_time,
+        # Kernel compilation (or loading it from numba's cache) is timed apart: us_per_step
+        # is the simulation alone.
+        "compile_time_s": res.compile_time,
         "us_per_step": 1e6 * res.wall_time / max(res.steps, 1),
         "seed": cfg["simulation"]["seed"],
         "versions": versions(),

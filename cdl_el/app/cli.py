@@ -272,7 +272,9 @@ def summary_table(metrics: dict[str, Any]) -> str:
     lines = [
         f"{metrics['scenario']}  mode={metrics['mode']}  status={metrics['status']}  "
         f"simulated {metrics['simulated_time']:.1f} s in {metrics['wall_time_s']:.1f} s "
-        f"({metrics['us_per_step']:.1f} us/step)"
+        f"({metrics['us_per_step']:.1f} us/step"
+        + (f"; kernels compiled in {metrics['compile_time_s']:.1f} s"
+           if (metrics.get("compile_time_s") or 0) > 1.0 else "") + ")"
         + (f"  consolidation={metrics['consolidation']}" if metrics.get("consolidation")
            else ""),
         f"{'agent':>5}  {'est. settle [s]':>15}  {'max |e| t>=' + format(s['transient'], 'g'):>14}s"

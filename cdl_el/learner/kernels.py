@@ -523,6 +523,24 @@ def _messages(fw, iw, step):
         use[e] = 1 if last[e] >= 0 and step - last[e] <= iw[I_TIMEOUT] else 0
 
 
+#: The one signature the simulation calls :func:`stage_kernel` with: (fw, iw, q'', stage,
+#: step), C-contiguous float64 / int64 buffers and two integers.
+STAGE_SIGNATURE = (types.float64[::1], types.int64[::1], types.float64[::1], types.int64,
+                   types.int64)
+
+
+def compile_stage_kernel() -> float:
+    """Make :func:`stage_kernel` ready for :data:`STAGE_SIGNATURE`: loaded from numba's cache
+    (tens of milliseconds) or, after an edit or on a new machine, compiled (about ten
+    seconds). Returns the time it took [s]."""
+    import time
+
+    started = time.perf_counter()
+    if STAGE_SIGNATURE not in {tuple(sig) for sig in stage_kernel.signatures}:
+        stage_kernel.compile(STAGE_SIGNATURE)
+    return time.perf_counter() - started
+
+
 @njit(cache=True)
 def stage_kernel(fw, iw, acc, stage, step) -> int:
     """Everything one RK4 stage needs besides the plant, for every agent.

@@ -65,6 +65,7 @@ class SimulationResult:
     status: str = "completed"
     message: str = ""
     wall_time: float = 0.0
+    compile_time: float = 0.0
     steps: int = 0
     extra: dict = field(default_factory=dict)
 
@@ -206,6 +207,12 @@ class ClosedLoop:
             channel.update(0)
         acc = np.zeros(N * n)
         block_start, block_rows = 0, 0
+        # Compile (or load from numba's cache) the kernel and the plant's own compiled
+        # parts before the clock starts: compile time is not simulation time.
+        compiling = time.perf_counter()
+        kn.compile_stage_kernel()
+        accel()
+        compile_time = time.perf_counter() - compiling
         started = time.perf_counter()
         step = 0
         pending = list(timeline or [])
@@ -287,7 +294,8 @@ class ClosedLoop:
             W_final=W_view.transpose(0, 2, 1).copy(),
             W_bar=(W_sum / n_window).transpose(0, 2, 1).copy() if n_window else None,
             window=(float(window[0]), float(window[1])), window_samples=n_window,
-            status=status, message=message, wall_time=wall, steps=step,
+            status=status, message=message, wall_time=wall, compile_time=compile_time,
+            steps=step,
             extra={"channel": channel,
                    "centers": [centers[i, : active[i]].copy() for i in range(N)]
                    if kind else None, "active": active.copy(),
