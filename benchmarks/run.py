@@ -4,6 +4,7 @@
     python benchmarks/run.py --quick         # shorter runs, for a smoke test
     python benchmarks/run.py --json out.json
     python benchmarks/run.py --sweep         # a study on Dask against the same runs in a row
+    python benchmarks/run.py --e2e           # the paper's `cdl-el`, end to end, by phase
 
 Every case runs in its own subprocess, so its peak resident memory is its own; "state"
 is the simulator's own memory for the state and per-step buffers, records apart. Speed
@@ -120,6 +121,25 @@ def _worker(case: dict) -> dict:
             q_ref = np.load(q_path)
             out["max_abs_q_diff_vs_dt1e-3"] = float(np.abs(res.q - q_ref).max())
         return out
+    if name == "floor":
+        # The plant's floor: the merged ABA calls of the paper run (four per RK4 step) alone.
+        from cdl_el import config
+        from cdl_el.scenario import build
+
+        scn = build(config.validate(_paper_raw(case["duration"]), REPO))
+        N, n = scn.N, scn.n
+        q, dq, tau = (np.zeros(N * n) for _ in range(3))
+        accel = scn.plant.bind(q, dq, tau)
+        accel()
+        steps = int(round(case["duration"] / 1e-3))
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            accel()
+            accel()
+            accel()
+            accel()
+        wall = time.perf_counter() - t0
+        return {"wall_s": wall, "steps": steps, "us_per_step": 1e6 * wall / steps}
     if name == "reference":
         from cdl_el import config
         from cdl_el.scenario import build
@@ -243,8 +263,43 @@ def sweep_benchmark() -> dict:
             "workers": __import__("os").cpu_count()}
 
 
+def e2e_benchmark(repeats: int = 2) -> dict:
+    """The paper's ``cdl-el`` (no arguments: 300 s, figures included) end to end, warm (one
+    run first), as a user runs it, with its phases (the CLI's ``--timings``: start-up, the
+    scenario, compilation or cache loading, simulation, evaluation, figures, writing); the
+    plant's floor measured in this session (the same number of merged ABA calls alone) and
+    the plain NumPy loop (:mod:`cdl_el.simulation.reference`, 3 s, scaled to 300 s)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        subprocess.run([sys.executable, "-m", "cdl_el", "--out", f"{tmp}/warm", "--quiet"],
+                       check=True, cwd=tmp)
+        best = None
+        for k in range(repeats):
+            started = time.perf_counter()
+            subprocess.run([sys.executable, "-m", "cdl_el", "--out", f"{tmp}/run{k}", "--quiet",
+                            "--timings", f"{tmp}/t{k}.json"], check=True, cwd=tmp)
+            total = time.perf_counter() - started
+            phases = json.loads(Path(f"{tmp}/t{k}.json").read_text())
+            if best is None or total < best[0]:
+                best = (total, phases)
+    total, phases = best
+    floor = run_case({"name": "floor", "duration": 300.0})
+    ref = run_case({"name": "reference", "duration": 3.0})
+    steps = 300_000
+    numpy_loop = ref["us_per_step"] * 1e-6 * steps
+    out = {"total_s": total, "startup_s": total - phases["in_process_s"],
+           **{k: v for k, v in phases.items() if k != "in_process_s"},
+           "other_s": phases["in_process_s"] - sum(v for k, v in phases.items()
+                                                   if k != "in_process_s"),
+           "floor_s": floor["wall_s"], "numpy_loop_s": numpy_loop}
+    out["simulation_over_floor"] = out["simulation_s"] / out["floor_s"]
+    out["numpy_loop_over_total"] = numpy_loop / total
+    return out
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description="cdl-el benchmark suite")
+    p.add_argument("--e2e", action="store_true",
+                   help="only the end-to-end paper job, by phase, with the plant's floor")
     p.add_argument("--sweep", action="store_true",
                    help="only the study benchmark: 8 paper-length cases, serial vs Dask")
     p.add_argument("--quick", action="store_true", help="a tenth of the simulated time")
@@ -254,6 +309,19 @@ def main() -> None:
     args = p.parse_args()
     if args.worker:
         print(json.dumps(_worker(json.loads(args.worker))))
+        return
+    if args.e2e:
+        r = e2e_benchmark()
+        print("| phase | wall [s] |\n|---|---|")
+        for key in ("startup_s", "prepare_s", "compile_s", "simulation_s", "evaluation_s",
+                    "figures_s", "writing_s", "other_s", "total_s"):
+            print(f"| {key[:-2].replace('_', ' ')} | {r[key]:.2f} |")
+        print(f"\nplant floor (1.2 M merged ABA calls alone): {r['floor_s']:.2f} s; simulation "
+              f"/ floor = {r['simulation_over_floor']:.2f}")
+        print(f"plain NumPy loop for the same 300 s: {r['numpy_loop_s']:.0f} s; "
+              f"{r['numpy_loop_over_total']:.1f}x the end-to-end job")
+        if args.json:
+            args.json.write_text(json.dumps(r, indent=2) + "\n")
         return
     if args.sweep:
         r = sweep_benchmark()

@@ -82,11 +82,15 @@ class Run:
         path: The run directory.
         config: The resolved config (``config.toml``).
         metrics: ``metrics.json`` as a dict.
+        timings: For a run made in this process, the seconds its phases took
+            (``prepare_s``, ``compile_s``, ``simulation_s``, ``evaluation_s``, ``figures_s``,
+            ``writing_s``); empty for a loaded one.
     """
 
     path: Path
     config: dict[str, Any]
     metrics: dict[str, Any]
+    timings: dict[str, float] = field(default_factory=dict, compare=False)
     _evaluation: Evaluation | None = field(default=None, repr=False, compare=False)
 
     @property
@@ -252,7 +256,9 @@ def execute(options: RunOptions, scenario: Scenario | None = None, *,
     from cdl_el.learner import learned
     from cdl_el.results import evaluate, load_learned_models, write_run
 
+    preparing = time.perf_counter()
     scn = prepare(options) if scenario is None else scenario
+    prepared = time.perf_counter() - preparing
     cfg = scn.config
     mode = cfg["controller"]["mode"]
     W0 = centers0 = reused_from = None
@@ -282,12 +288,17 @@ def execute(options: RunOptions, scenario: Scenario | None = None, *,
                    channel=channel)
     if progress is not None and res.status != "completed":
         progress(duration, duration)  # the end, for a progress bar to close
+    evaluating = time.perf_counter()
     ev = evaluate(scn, res, mode)
     ev.metrics["reused_from"] = reused_from
-    write_run(out, scn, ev, figures=options.figures)
+    timings = {"prepare_s": prepared, "compile_s": res.compile_time,
+               "simulation_s": res.wall_time,
+               "evaluation_s": time.perf_counter() - evaluating}
+    write_run(out, scn, ev, figures=options.figures, timings=timings)
     # Read back what was written: a Run is its directory, whether just run or loaded.
     written = load_run(out)
     written._evaluation = ev
+    written.timings = timings
     return written, ev
 
 

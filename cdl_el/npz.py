@@ -17,13 +17,22 @@ import numpy as np
 _EPOCH = (1980, 1, 1, 0, 0, 0)
 
 
+#: zlib level of compressed files: level 1 takes a third of the default's (6) time for
+#: files a few percent larger (measured on a paper run's trajectory: 1.1 s -> 0.3 s).
+COMPRESS_LEVEL = 1
+
+
 def write_npz(path: str | Path, arrays: Mapping[str, object], compress: bool = False) -> None:
     """Write ``arrays`` as a ``.npz`` readable by :func:`numpy.load` (no pickles)."""
     method = zipfile.ZIP_DEFLATED if compress else zipfile.ZIP_STORED
-    with zipfile.ZipFile(path, "w", compression=method) as zf:
+    with zipfile.ZipFile(path, "w", compression=method,
+                         compresslevel=COMPRESS_LEVEL if compress else None) as zf:
         for name, value in arrays.items():
             info = zipfile.ZipInfo(f"{name}.npy", date_time=_EPOCH)
             info.compress_type = method
+            if compress:  # the member's own level (ZipFile's applies only to writestr/write)
+                attr = "compress_level" if hasattr(info, "compress_level") else "_compresslevel"
+                setattr(info, attr, COMPRESS_LEVEL)
             info.external_attr = 0o644 << 16
             with zf.open(info, "w", force_zip64=True) as f:
                 np.lib.format.write_array(f, np.asanyarray(value), allow_pickle=False)

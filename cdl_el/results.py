@@ -19,6 +19,7 @@ import os
 import platform
 import shutil
 import sys
+import time
 from dataclasses import dataclass
 from importlib import metadata
 from pathlib import Path
@@ -377,8 +378,12 @@ def partial_path(out: Path) -> Path:
     return out.with_name(out.name + f".partial-{os.getpid()}")
 
 
-def write_run(out: Path, scn: Scenario, ev: Evaluation, figures: bool = True) -> Path:
-    """Write the run directory atomically: build ``<out>.partial``, then rename to ``out``."""
+def write_run(out: Path, scn: Scenario, ev: Evaluation, figures: bool = True,
+              timings: dict[str, float] | None = None) -> Path:
+    """Write the run directory atomically: build ``<out>.partial``, then rename to ``out``.
+    ``timings`` receives ``figures_s`` and ``writing_s`` (the rest) [s]."""
+    started = time.perf_counter()
+    spent_on_figures = 0.0
     out = Path(out)
     if out.exists():
         raise RunDirectoryError(f"output directory '{out}' already exists; choose another --out")
@@ -389,20 +394,27 @@ def write_run(out: Path, scn: Scenario, ev: Evaluation, figures: bool = True) ->
         (tmp / "learned").mkdir(parents=True)
         (tmp / "config.toml").write_text(config_mod.to_toml(scn.config))
         (tmp / "metrics.json").write_text(json.dumps(_jsonable(ev.metrics), indent=2) + "\n")
-        write_npz(tmp / "trajectory.npz", ev.trajectory, compress=True)
+        # Stored, not deflated: float64 records shrink by 15 % only, for twenty times the
+        # writing time (0.7 s of a paper run's 30 MB trajectory).
+        write_npz(tmp / "trajectory.npz", ev.trajectory)
         if ev.orbit:
-            write_npz(tmp / "orbit.npz", ev.orbit, compress=True)
+            write_npz(tmp / "orbit.npz", ev.orbit)
         for model in ev.models:
             model.save(tmp / "learned" / f"agent_{model.agent}.npz")
         _write_robots(tmp / "robots", scn)
         if figures and len(ev.trajectory["t"]) > 1:
             from cdl_el.app.plots import write_figures
 
+            drawing = time.perf_counter()
             write_figures(tmp / "figures", ev)
+            spent_on_figures = time.perf_counter() - drawing
         tmp.rename(out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+    if timings is not None:
+        timings["figures_s"] = spent_on_figures
+        timings["writing_s"] = time.perf_counter() - started - spent_on_figures
     return out
 
 

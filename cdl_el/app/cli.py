@@ -9,10 +9,12 @@ one); ``--debug`` shows the traceback.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import shutil
 import signal
 import sys
+import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -22,6 +24,7 @@ from cdl_el.api import RunOptions
 from cdl_el.errors import CdlError, ConfigError
 
 VERBS = ("run", "sweep", "robots", "configs", "play")
+_STARTED = 0.0  # when main() began (for --timings)
 
 EXIT_CODES = """exit codes:
   0    the run completed (and tracks, when it is long enough to judge)
@@ -88,6 +91,7 @@ def _run_parser() -> argparse.ArgumentParser:
                         "(other options still override)")
     p.add_argument("--view", action="store_true",
                    help="stream the simulation live into a meshcat viewer (prints its URL)")
+    p.add_argument("--timings", type=Path, help=argparse.SUPPRESS)
     p.add_argument("--version", action="version", version=f"cdl-el {__version__}")
     return p
 
@@ -151,8 +155,10 @@ def run(args: argparse.Namespace) -> int:
     from cdl_el.api import console_progress, default_out, execute, prepare
     from cdl_el.results import partial_path
 
+    entered = time.perf_counter()
     options = options_from(args)
     scn = prepare(options)
+    prepared = time.perf_counter() - entered
     out = options.out if options.out is not None else default_out(
         scn.config["scenario"]["name"])
     if out.exists():
@@ -167,6 +173,10 @@ def run(args: argparse.Namespace) -> int:
             if server is not None:
                 server.close()
     metrics = result.metrics
+    if args.timings is not None:
+        # For benchmarks/run.py: the phases of this job, and all of it since main() began.
+        args.timings.write_text(json.dumps({**result.timings, "prepare_s": prepared,
+                                            "in_process_s": time.perf_counter() - _STARTED}))
     if not args.quiet:
         print(summary_table(metrics))
         print(f"run directory: {out}")
@@ -450,6 +460,8 @@ def robots_command(argv: list[str]) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``cdl-el`` console script; returns the exit code."""
+    global _STARTED
+    _STARTED = time.perf_counter()
     argv = list(sys.argv[1:] if argv is None else argv)
     debug = "--debug" in argv
     verb = "run"

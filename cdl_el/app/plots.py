@@ -51,8 +51,9 @@ def _grid(n: int) -> tuple[int, int]:
 #: MIN_FONT * DPI / 72 >= 10 px at 100 % zoom.
 DPI = 110
 MIN_FONT = 7.5
-#: Points per line at most: a screen shows no more (the rest costs time, not detail).
-MAX_POINTS = 4000
+#: Points per line at most: about three per pixel of a 5-inch panel at DPI (a screen shows
+#: no more; the rest costs time, not detail).
+MAX_POINTS = 1500
 #: Line styles cycled over the agents with the colours, so identical agents stay visible.
 LINESTYLES = ("-", "--", "-.", ":")
 
