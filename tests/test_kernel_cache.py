@@ -1,6 +1,7 @@
 """Compiled kernels cannot go stale: an edit to a learner function that the stage kernel
 inlines (the control law in controller.py) takes effect on the next run, with no cache to
-delete by hand, and unchanged sources keep their cache."""
+delete by hand, and unchanged sources keep their cache; compilation is timed apart from the
+simulation; ``python -m cdl_el.precompile`` fills the cache ahead of the first run."""
 
 from __future__ import annotations
 
@@ -25,14 +26,17 @@ scn = build(config.validate(raw, config.bundled_config_path().parent))
 res = scn.closed_loop().run(0.05, 1e-3, 10)
 print(repr(float(res.r[-1].sum())))
 print(cache.ensure_fresh([controller, estimator, rbf, kernels]))
+print(repr(res.compile_time), repr(res.wall_time))
 """
 
 
-def _run(copy: Path) -> tuple[float, bool]:
+def _run(copy: Path) -> tuple[float, bool, float, float]:
+    """(sum of the last r, whether the cache was stale afterwards, compile time, simulation
+    time) of a 50 ms paper run from the package copy."""
     env = {**os.environ, "PYTHONPATH": str(copy)}
     out = subprocess.run([sys.executable, "-c", SCRIPT, str(copy)], env=env, check=True, cwd=copy,
                          capture_output=True, text=True).stdout.split()
-    return float(out[0]), out[1] == "True"
+    return float(out[0]), out[1] == "True", float(out[2]), float(out[3])
 
 
 @pytest.mark.slow
@@ -41,12 +45,30 @@ def test_edit_to_an_inlined_function_takes_effect(tmp_path):
     the new law is used; the second run's cache is then current (nothing left to drop)."""
     shutil.copytree(REPO / "cdl_el", tmp_path / "cdl_el",
                     ignore=shutil.ignore_patterns("__pycache__"))
-    before, _ = _run(tmp_path)
+    before, _, compiled, simulated = _run(tmp_path)
+    # A copy without caches compiles, and that time is not simulation time.
+    assert compiled > 1.0 and simulated < 0.5 < compiled
     source = tmp_path / "cdl_el" / "learner" / "controller.py"
     text = source.read_text()
     law = "r[i, j] = dq[i, j] - (v - lam * e[i, j])"
     assert law in text
     source.write_text(text.replace(law, "r[i, j] = 2.0 * (dq[i, j] - (v - lam * e[i, j]))"))
-    after, dropped_again = _run(tmp_path)
+    after, dropped_again, _, _ = _run(tmp_path)
     assert after != before
     assert not dropped_again
+    # Unchanged sources load from the cache in well under a second.
+    _, _, loaded, _ = _run(tmp_path)
+    assert loaded < 1.0
+
+
+@pytest.mark.slow
+def test_precompile_fills_the_cache_for_the_first_run(tmp_path):
+    """A copy of the package without caches, then ``python -m cdl_el.precompile`` (what the
+    package build runs): the first run loads the kernels (compile time under a second)."""
+    shutil.copytree(REPO / "cdl_el", tmp_path / "cdl_el",
+                    ignore=shutil.ignore_patterns("__pycache__"))
+    env = {**os.environ, "PYTHONPATH": str(tmp_path)}
+    subprocess.run([sys.executable, "-m", "cdl_el.precompile"], env=env, check=True,
+                   cwd=tmp_path, capture_output=True)
+    _, _, compiled, _ = _run(tmp_path)
+    assert compiled < 1.0

@@ -314,6 +314,7 @@ def check_page(page, run_dir: Path, agents: list[int], start: float, end: float,
     assert not external, external
 
 
+@pytest.mark.slow  # a real browser or server: the full suite
 def test_exported_html_in_chromium(run_dir, browser, tmp_path):
     """cdl-el play RUN --html: self-contained page, animation of the window, FK positions."""
     html = tmp_path / "play.html"
@@ -334,6 +335,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+@pytest.mark.slow  # a real browser or server: the full suite
 def test_live_server_in_chromium(run_dir, browser, tmp_path):
     """cdl-el play RUN: the live meshcat server serves the same scene and animation."""
     port = _free_port()
@@ -361,6 +363,7 @@ def test_live_server_in_chromium(run_dir, browser, tmp_path):
         proc.wait(timeout=10)
 
 
+@pytest.mark.slow  # a real browser or server: the full suite
 def test_busy_port_is_a_clear_error(run_dir):
     """A --port already in use is one line naming the port, exit code 2."""
     with socket.socket() as s:
@@ -394,6 +397,7 @@ def ur5_page(tmp_path_factory) -> tuple[Path, Path, dict]:
     return out, html, info
 
 
+@pytest.mark.slow  # a real browser or server: the full suite
 def test_five_ur5_page_is_at_most_10_mb(ur5_page):
     """Meshes are sent once for all ten arms and ghosts; keyframes are float32 arrays."""
     _, html, info = ur5_page
@@ -404,6 +408,7 @@ def test_five_ur5_page_is_at_most_10_mb(ur5_page):
     assert size <= 10e6, size
 
 
+@pytest.mark.slow  # a real browser or server: the full suite
 def test_five_ur5_view_in_chromium(ur5_page, browser, tmp_path):
     """Each of five UR5 arms takes its fifth of the page width at the start, the labels are
     upright and readable, and the ghost (on its arm at t = 0) shows as a rim of its colour."""

@@ -179,6 +179,7 @@ def test_bad_sweep_input_is_one_line_exit_2(args, key, tmp_path, capsys):
     assert not (out / "cases").exists()
 
 
+@pytest.mark.slow  # a fresh interpreter importing Dask
 def test_unreachable_scheduler_is_one_line_within_10_s(tmp_path):
     """--scheduler at an address where nobody listens: exit 2, one line, within 10 s."""
     started = time.perf_counter()
