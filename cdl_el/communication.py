@@ -116,6 +116,8 @@ class Channel:
         #: per agent, the intervals [lost, regained] (regained None: to the end) during
         #: which the graph of up edges had no path from the leader to it
         self.outages: list[list[list[float | None]]] = [[] for _ in range(N)]
+        #: (time, up mask) at every change of the topology
+        self.up_log: list[tuple[float, NDArray]] = []
 
     # --- the topology --------------------------------------------------------------------
     def edge_index(self, source: int, target: int) -> int:
@@ -160,14 +162,19 @@ class Channel:
             self._freeze(t)
         self.up = up
         self.changed = True
+        if self.up_log and self.up_log[-1][0] == t:
+            self.up_log[-1] = (t, up.copy())
+        else:
+            self.up_log.append((t, up.copy()))
         self._log_outages(t)
         if self.config.period_steps == 0:
             self._propagate_continuous(t)
 
-    def reachable(self) -> NDArray:
-        """Nodes 0..N with a path from the leader over the edges up now."""
+    def reachable(self, up: NDArray | None = None) -> NDArray:
+        """Nodes 0..N with a path from the leader over the edges up now (or in ``up``)."""
         N = self.graph.num_agents
-        src, dst = self.graph.in_src[self.up], self.graph.in_dst[self.up]
+        up = self.up if up is None else up
+        src, dst = self.graph.in_src[up], self.graph.in_dst[up]
         reach = np.zeros(N + 1, dtype=bool)
         reach[0] = True
         for _ in range(N):
@@ -245,12 +252,20 @@ class Channel:
         tau[np.isposinf(tau)] = t_end
         return tau
 
-    def cut_off_threshold(self) -> float:
-        """An agent whose leader information is older than this at the end [s] has lost
-        the leader: ``graph.timeout`` plus one schedule cycle (a switching topology may need
-        a whole cycle to carry the leader's state down), plus one period."""
+    def cut_off(self, t_end: float) -> list[int]:
+        """Agents (1-based) cut off from the leader for good: no path from it in the union
+        of the edges that were up at any time during the final window of ``graph.timeout``
+        plus one schedule cycle (a jointly connected switching topology has one there). Packet
+        loss does not cut an agent off: a lossy edge is up."""
         c = self.config
-        return (c.timeout_steps + self._cycle + c.period_steps) * c.dt
+        window = (c.timeout_steps + self._cycle) * c.dt
+        union = np.zeros(self.E, dtype=bool)
+        for k, (t, up) in enumerate(self.up_log):
+            ends = self.up_log[k + 1][0] if k + 1 < len(self.up_log) else np.inf
+            if ends > t_end - window - 1e-12 and t <= t_end + 1e-12:
+                union |= up
+        reach = self.reachable(union)[1:]
+        return [i + 1 for i, ok in enumerate(reach) if not ok]
 
 
 def build_channel(cfg: dict[str, Any], graph: Graph) -> Channel | None:

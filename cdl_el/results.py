@@ -102,8 +102,9 @@ def _communication_report(scn: Scenario, res: SimulationResult,
     """The network's settings, and per agent (into ``agents``) the time it last had a path
     from the leader (the leader time of the freshest information that can have reached it,
     :class:`~cdl_el.communication.Channel`) and whether its estimator converged (both errors
-    below ``metrics.settling_threshold`` at the end). Agents whose information is older than
-    the channel's threshold at the end are cut off for good, named in one warning."""
+    below ``metrics.settling_threshold`` at the end). Agents with no path from
+    the leader through the edges that were up over the final window are cut off for good
+    (:meth:`~cdl_el.communication.Channel.cut_off`), named in one warning."""
     g = scn.config["graph"]
     report: dict[str, Any] = {
         "period": g["period"], "loss": g["loss"], "hold": g["hold"], "timeout": g["timeout"],
@@ -112,17 +113,16 @@ def _communication_report(scn: Scenario, res: SimulationResult,
     threshold = scn.config["metrics"]["settling_threshold"]
     t_end = float(res.t[-1]) if len(res.t) else 0.0
     fresh = channel.freshest(t_end) if channel is not None else np.full(scn.N, t_end)
-    limit = channel.cut_off_threshold() if channel is not None else np.inf
+    report["cut_off_agents"] = channel.cut_off(t_end) if channel is not None else []
     for i, entry in enumerate(agents):
-        last = fresh[i]
+        # Connected at the end: a path now; cut off: the freshest leader time it got.
+        last = fresh[i] if i + 1 in report["cut_off_agents"] else t_end
         entry["last_path_time"] = None if not np.isfinite(last) else float(last)
         if channel is not None and not g["schedule"]:
             # (a switching topology loses and regains paths every dwell by design)
             entry["leader_outages"] = channel.outages[i]
         entry["estimator_converged"] = bool(
             len(res.t) and max(res.chi_error[-1, i], res.A_error[-1, i]) < threshold)
-        if t_end - last > limit:
-            report["cut_off_agents"].append(i + 1)
     cut = report["cut_off_agents"]
     if cut:
         when = sorted({agents[i - 1]["last_path_time"] for i in cut},
@@ -375,7 +375,8 @@ def verdict(scn: Scenario, res: SimulationResult, track: NDArray, after: NDArray
 def partial_path(out: Path) -> Path:
     """Where :func:`write_run` builds ``out`` before renaming it (one per process)."""
     out = Path(out)
-    return out.with_name(out.name + f".partial-{os.getpid()}")
+    # Host and process: unique even when workers of several machines share the folder.
+    return out.with_name(out.name + f".partial-{platform.node() or 'host'}-{os.getpid()}")
 
 
 def write_run(out: Path, scn: Scenario, ev: Evaluation, figures: bool = True,

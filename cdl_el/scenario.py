@@ -18,6 +18,7 @@ from numpy.typing import NDArray
 from cdl_el import config as config_mod
 from cdl_el import design
 from cdl_el.communication import Channel, build_channel, check_graph_events
+from cdl_el.communication import settings as communication_settings
 from cdl_el.config import AUTO
 from cdl_el.errors import ConfigError, GraphError
 from cdl_el.events import GRAPH_KINDS, event_steps
@@ -526,6 +527,7 @@ def build(cfg: dict[str, Any]) -> Scenario:
     cfg["learning"]["window"] = list(window)
     record_every = int(round(1.0 / (sim["record_rate"] * sim["dt"])))
     _check_memory(N, n, network, graph, duration, sim["dt"], record_every)
+    communication_settings(cfg, graph)  # the schedule's dwell times in whole steps
     _check_step_size(plant, gains.K, q0, sim["dt"], orbit[0], nominal,
                      1.0 / sim["record_rate"], duration)
     return Scenario(cfg, robots, plant, leader, graph, network, gains, q0, dq0, window,

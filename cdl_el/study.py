@@ -95,6 +95,9 @@ def parse_grid(items: Sequence[str]) -> dict[str, list[Any]]:
         if not sep or not key:
             raise ConfigError("--grid", f"expects KEY=V1,V2,..., got {item!r}")
         parts = _split_values(text)
+        if key in grid:
+            raise ConfigError("--grid", f"{key} is given twice; put all its values in one "
+                                        f"--grid {key}=V1,V2,...")
         if not parts:
             raise ConfigError("--grid", f"{key} has no values; give e.g. --grid {key}=1,2")
         grid[key] = [config_mod.parse_override(f"{key}={p}")[1] for p in parts]
@@ -283,7 +286,10 @@ def run_case(case: Case) -> dict[str, Any]:
     if case.error is not None:
         return _failed_row(case, "error", case.error)
     if finished(out, case.config_hash):
-        return _skipped_row(case)
+        try:
+            return _skipped_row(case)
+        except (OSError, ValueError, KeyError):
+            pass  # an unreadable earlier run: run the case again
     if out.exists():  # an unfinished or stale run of this case: run it again
         shutil.rmtree(out)
     started = time.perf_counter()
@@ -296,12 +302,15 @@ def run_case(case: Case) -> dict[str, Any]:
         return _failed_row(case, "failed", f"{type(exc).__name__}: {exc}",
                            time.perf_counter() - started)
     wall = time.perf_counter() - started
-    tmp = out / "case.json.tmp"
-    tmp.write_text(json.dumps({"case": case.id, "config_hash": case.config_hash,
-                               "values": case.values, "seed": case.seed,
-                               "wall_time_s": wall}, default=str) + "\n")
-    tmp.replace(out / "case.json")
-    return row_from_run(case, out, wall, skipped=False)
+    try:
+        tmp = out / "case.json.tmp"
+        tmp.write_text(json.dumps({"case": case.id, "config_hash": case.config_hash,
+                                   "values": case.values, "seed": case.seed,
+                                   "wall_time_s": wall}, default=str) + "\n")
+        tmp.replace(out / "case.json")
+        return row_from_run(case, out, wall, skipped=False)
+    except (OSError, ValueError, KeyError) as exc:
+        return _failed_row(case, "failed", f"{type(exc).__name__}: {exc}", wall)
 
 
 # --- the engine -----------------------------------------------------------------------------
@@ -361,8 +370,15 @@ def execute_sweep(base: RunOptions, grid: Mapping[str, Sequence[Any]], seeds: Se
     check_grid_keys(grid)
     if workers is not None and workers < 1:
         raise ConfigError("--workers", f"must be >= 1, got {workers}")
-    out = Path(out)
+    base, out = _absolute(base), Path(out).resolve()
+    from cdl_el.api import validated_config
+
+    validated_config(base)  # the options every case shares: a one-line error up front
     cases = build_cases(base, grid, seeds, out)
+    errors = {c.error for c in cases}
+    if None not in errors:
+        raise ConfigError("--grid", f"no case of the sweep is valid; the first: "
+                                    f"{cases[0].error}")
     rows: dict[str, dict[str, Any]] = {}
     interrupted = False
     todo = []
@@ -390,25 +406,31 @@ def execute_sweep(base: RunOptions, grid: Mapping[str, Sequence[Any]], seeds: Se
                 announce(f"dask: {len(todo)} case(s) to run on "
                          f"{len(client.scheduler_info()['workers'])} worker(s)"
                          + (f"; dashboard {link}" if link else ""))
-            futures = [client.submit(run_case, c, key=f"cdl-el-{c.id}-{c.config_hash}",
-                                     pure=False) for c in todo]
+            futures = {client.submit(run_case, c, key=f"cdl-el-{c.id}-{c.config_hash}",
+                                     pure=False): c for c in todo}
             try:
-                for future in as_completed(futures):
-                    row = future.result()
+                for future in as_completed(list(futures)):
+                    try:
+                        row = future.result()
+                    except Exception as exc:  # the task itself died (KilledWorker, ...)
+                        row = _failed_row(futures[future], "failed",
+                                          f"{type(exc).__name__}: {exc}")
                     rows[row["case"]] = row
                     done += 1
                     if progress is not None:
                         progress(done, len(cases))
             except KeyboardInterrupt:
                 interrupted = True
-                client.cancel(futures)
+                client.cancel(list(futures))
     for case in cases:  # a consistent table: every case, run or not
         rows.setdefault(case.id, _failed_row(case, "interrupted",
                                              "not run: the sweep was interrupted"))
-    _clean_partials(out)
+    if not interrupted:  # (a remote cluster may still be finishing cancelled tasks)
+        _clean_partials(out)
     table = _write_results(out, [rows[c.id] for c in cases], list(grid))
     _write_figures(out, table, list(grid))
-    runs = {c.id: Path(c.options.out) for c in cases if Path(c.options.out).is_dir()}
+    runs = {c.id: Path(c.options.out) for c in cases
+            if finished(Path(c.options.out), c.config_hash)}
     return Sweep(out, table, runs, interrupted)
 
 
@@ -422,6 +444,15 @@ def default_out(base: RunOptions, grid: Mapping[str, Sequence[Any]],
     name = Path(str(base.config)).stem if base.config else (base.robot or (
         Path(base.urdf).stem if base.urdf else config_mod.DEFAULT_SCENARIO))
     return Path("sweeps") / f"{_text(name)}-{_hash_text(what)[:8]}"
+
+
+def _absolute(base: RunOptions) -> RunOptions:
+    """The options with the paths made absolute (the workers may run elsewhere)."""
+    config = base.config
+    if config is not None and Path(str(config)).exists():
+        config = Path(str(config)).resolve()
+    urdf = Path(base.urdf).resolve() if base.urdf is not None else None
+    return replace(base, config=config, urdf=urdf)
 
 
 def _clean_partials(out: Path) -> None:
@@ -455,15 +486,20 @@ def _write_results(out: Path, rows: list[dict[str, Any]], keys: list[str]):
     cols = [c for c in first if c in table.columns] + sorted(
         c for c in table.columns if c not in first)
     table = table.reindex(columns=cols)
+    for key in keys:  # a grid of mixed types (10 and [10, 10]) is a column of text
+        kinds = {type(v) for v in table[key].dropna()}
+        if len(kinds) > 1 and not kinds <= {int, float}:
+            table[key] = table[key].map(lambda v: v if v is None else str(v))
     tmp_csv, tmp_pq = out / "results.csv.tmp", out / "results.parquet.tmp"
     table.to_csv(tmp_csv, index=False)
+    tmp_csv.replace(out / "results.csv")
     try:
         table.to_parquet(tmp_pq, index=False)
-    except ImportError:  # pragma: no cover - pyarrow comes with the cluster extra
-        tmp_pq = None
-    tmp_csv.replace(out / "results.csv")
-    if tmp_pq is not None:
         tmp_pq.replace(out / "results.parquet")
+    except Exception as exc:  # the CSV is the table; parquet is a convenience
+        tmp_pq.unlink(missing_ok=True)
+        sys.stderr.write(f"cdl-el: results.parquet not written ({type(exc).__name__}: "
+                         f"{exc}); results.csv has the table\n")
     return table
 
 
@@ -541,6 +577,9 @@ def sweep(config: str | Path | None = None, *, grid: Mapping[str, Sequence[Any]]
     base = RunOptions(config=config, duration=duration,
                       overrides=tuple((set or {}).items()), figures=figures,
                       **{k: (Path(v) if k == "urdf" else v) for k, v in arm_options.items()})
+    for key, values in grid.items():
+        if isinstance(values, (str, bytes)) or not hasattr(values, "__iter__"):
+            raise ConfigError("grid", f"{key} must map to a list of values, got {values!r}")
     grid = {k: list(v) for k, v in grid.items()}
     return execute_sweep(base, grid, list(seeds), Path(out), workers=workers,
                          scheduler=scheduler)

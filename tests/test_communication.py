@@ -79,6 +79,33 @@ def test_topology_masks_and_the_freshest_leader_information():
     assert ch.outages[1] == [[40.0, 45.0]]
 
 
+def test_lossy_or_switching_but_connected_is_never_cut_off():
+    """Loss does not cut an agent off (a lossy edge is up); nor does a jointly connected
+    switching chain 0 -> 1 -> ... -> 7 whose leader information takes several cycles to
+    reach its far end; a failed link does, for the agents below it."""
+    g = Graph(7, [[k, k + 1] for k in range(7)])
+    cfg = {"graph": {"period": 0.1, "loss": 0.7, "hold": "predict", "timeout": 1.0,
+                     "schedule": None}, "simulation": {"dt": 1e-3, "seed": 0}}
+    ch = Channel(g, settings(cfg, g))
+    ch.update(0)
+    for k in range(600):
+        ch.deliveries(100 * k)
+    assert ch.cut_off(60.0) == []
+    even = [[k, k + 1] for k in range(0, 7, 2)]
+    odd = [[k, k + 1] for k in range(1, 7, 2)]
+    cfg["graph"] = {**cfg["graph"], "period": 0.0, "loss": 0.0,
+                    "schedule": [{"edges": even, "dwell": 0.5}, {"edges": odd, "dwell": 0.5}]}
+    ch = Channel(g, settings(cfg, g))
+    for step in range(0, 60001, 500):
+        ch.update(step)
+    assert ch.cut_off(60.0) == []
+    ch.now = 60000
+    ch.link(3, 4, up=False)
+    for step in range(60500, 62501, 500):
+        ch.update(step)
+    assert ch.cut_off(62.5) == [4, 5, 6, 7]
+
+
 # --- bad input ------------------------------------------------------------------------------
 @pytest.mark.parametrize(("args", "key"), [
     (["--set", "graph.edges=[[0, 1], [1, 9]]"], "graph.edges"),

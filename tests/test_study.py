@@ -83,7 +83,7 @@ def test_failing_cases_are_rows_and_never_stop_the_others(tmp_path, capsys):
     """A case with bad input and a case that diverges are rows with their status, message
     and exit code; the others complete; the sweep exits 4 naming the first failure."""
     out = tmp_path / "study"
-    code = main(["sweep", "--grid", "controller.K=10,-1,100000", "--duration", "3",
+    code = main(["sweep", "--grid", "controller.K=10,-1,100000,[12, 8]", "--duration", "3",
                  "--workers", "2", "--out", str(out), "--quiet", "--no-figures"])
     err = capsys.readouterr().err
     assert code == 4, err
@@ -93,7 +93,10 @@ def test_failing_cases_are_rows_and_never_stop_the_others(tmp_path, capsys):
     assert table.loc["K=-1_seed=0", "exit_code"] == 2
     assert "controller.K" in table.loc["K=-1_seed=0", "message"]
     assert table.loc["K=100000_seed=0", "status"] in ("error", "diverged")
+    assert table.loc["K=12-8_seed=0", "status"] == "completed"
     assert "cases did not complete" in err
+    # A grid of mixed types (numbers and a list) still makes both tables.
+    assert len(pd.read_parquet(out / "results.parquet")) == 4
 
 
 def _wait(predicate, timeout: float) -> bool:
@@ -168,6 +171,9 @@ def test_remote_scheduler_survives_a_killed_worker_and_resumes(tmp_path):
     (["--grid", "controller.lambda=1,2", "--workers", "0"], "--workers"),
     (["--grid", "controller.lambda=1,2", "--seeds", "a..b"], "--seeds"),
     (["--grid", "simulation.seed=1,2"], "--seeds"),
+    (["nonexistent.toml", "--grid", "controller.lambda=1,2"], "nonexistent"),
+    (["--grid", "controller.lambda=-1,-2"], "controller.lambda"),
+    (["--grid", "controller.lambda=1", "--grid", "controller.lambda=2"], "twice"),
 ])
 def test_bad_sweep_input_is_one_line_exit_2(args, key, tmp_path, capsys):
     """Exit 2 and one line naming the problem, before any case runs."""

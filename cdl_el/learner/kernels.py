@@ -57,9 +57,9 @@ LEADER_ROWS = 2 * LEADER_BLOCK + 1
 #   W_sum      the running sum of What over the learning window; rec_*: the records
 #   held, held_A   per in-edge e, the last message delivered (sampled messages, SPEC 8);
 #              held_s: the held values at the stage; held_k: their RK4 stage derivatives
-#              (4, E, m); with the int fields edge_up (unused here: the channel's view),
-#              deliver (this exchange's deliveries), last_rx (step of the last delivery,
-#              -1: none) and use (the edges in the law this step)
+#              (4, E, m); with the int fields deliver (this exchange's deliveries),
+#              last_rx (step of the last delivery, -1: none) and use (the edges in the
+#              law this step)
 _FLOAT_FIELDS = (
     "x", "k0", "k1", "k2", "k3", "xs", "noise", "meas", "tau", "S", "S_full", "G", "rk", "e",
     "r", "y", "dxhat", "d2xhat", "z",
