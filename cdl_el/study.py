@@ -65,12 +65,12 @@ INSTALL_HINT = 'cdl-el sweep needs Dask; pip install "cdl-el[cluster]"'
 
 
 def _require_dask():
-    try:
-        import dask  # noqa: F401
-        import distributed  # noqa: F401
-        import pandas  # noqa: F401
-    except ImportError:
-        raise CdlError(INSTALL_HINT) from None
+    """The cluster extra is installed (found, not imported: a sweep with nothing left to run
+    does not pay for importing Dask)."""
+    import importlib.util
+
+    if any(importlib.util.find_spec(m) is None for m in ("dask", "distributed", "pandas")):
+        raise CdlError(INSTALL_HINT)
 
 
 # --- the cases ------------------------------------------------------------------------------
@@ -422,13 +422,19 @@ def execute_sweep(base: RunOptions, grid: Mapping[str, Sequence[Any]], seeds: Se
             except KeyboardInterrupt:
                 interrupted = True
                 client.cancel(list(futures))
-    for case in cases:  # a consistent table: every case, run or not
-        rows.setdefault(case.id, _failed_row(case, "interrupted",
-                                             "not run: the sweep was interrupted"))
+    for case in cases:  # a consistent table: every case, as it is on disk
+        if case.id not in rows:
+            if finished(Path(case.options.out), case.config_hash):
+                rows[case.id] = {**_skipped_row(case), "skipped": False}
+            else:
+                rows[case.id] = _failed_row(case, "interrupted",
+                                            "not run: the sweep was interrupted")
     if not interrupted:  # (a remote cluster may still be finishing cancelled tasks)
         _clean_partials(out)
     table = _write_results(out, [rows[c.id] for c in cases], list(grid))
-    _write_figures(out, table, list(grid))
+    drawn = all((out / "figures" / f"{_text(k)}.png").is_file() for k in grid)
+    if not (drawn and table["skipped"].fillna(False).astype(bool).all()):
+        _write_figures(out, table, list(grid))  # (nothing new: the figures stand)
     runs = {c.id: Path(c.options.out) for c in cases
             if finished(Path(c.options.out), c.config_hash)}
     return Sweep(out, table, runs, interrupted)

@@ -134,7 +134,7 @@ def test_remote_scheduler_survives_a_killed_worker_and_resumes(tmp_path):
                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
         out = tmp_path / "study"
         cmd = [sys.executable, "-m", "cdl_el", "sweep", *GRID, "--seeds", "0,1",
-               "--duration", "20", "--heterogeneity", "0.2", "--scheduler", address,
+               "--duration", "30", "--heterogeneity", "0.2", "--scheduler", address,
                "--out", str(out), "--quiet"]
         started = time.perf_counter()
         sweep = subprocess.Popen(cmd, cwd=tmp_path, env=env, stderr=subprocess.PIPE,
