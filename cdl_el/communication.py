@@ -136,6 +136,13 @@ class Channel:
             k -= dwell
         raise AssertionError  # pragma: no cover
 
+    def begin_step(self, step: int) -> None:
+        """The loop is at ``step``: events apply now, and a schedule set that starts now
+        takes over (called before the step's timeline actions)."""
+        self.now = step
+        if self.schedule_switches(step):
+            self.update(step)
+
     def schedule_switches(self, step: int) -> bool:
         """A schedule set starts at this step."""
         if not self.config.schedule:

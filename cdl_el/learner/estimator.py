@@ -42,9 +42,9 @@ def estimator_rhs(
 
 
 @njit(cache=True, inline="always")
-def agent_estimator(i, chihat, Ahat, chi0, A0, in_ptr, in_src, in_weight, beta1, beta2,
-                    dchihat, dAhat):
-    """:func:`estimator_rhs` for agent i alone: reads its neighbours, writes row i only."""
+def _own_prediction(i, chihat, Ahat, dchihat, dAhat):
+    """Agent i's own term, chihat_i' = Ahat_i chihat_i and Ahat_i' = 0, before the
+    neighbours' consensus terms are added."""
     m = chihat.shape[1]
     for a in range(m):
         s = 0.0
@@ -53,6 +53,14 @@ def agent_estimator(i, chihat, Ahat, chi0, A0, in_ptr, in_src, in_weight, beta1,
         dchihat[i, a] = s
         for b in range(m):
             dAhat[i, a, b] = 0.0
+
+
+@njit(cache=True, inline="always")
+def agent_estimator(i, chihat, Ahat, chi0, A0, in_ptr, in_src, in_weight, beta1, beta2,
+                    dchihat, dAhat):
+    """:func:`estimator_rhs` for agent i alone: reads its neighbours, writes row i only."""
+    m = chihat.shape[1]
+    _own_prediction(i, chihat, Ahat, dchihat, dAhat)
     for e in range(in_ptr[i], in_ptr[i + 1]):
         j = in_src[e]
         w1 = beta1 * in_weight[e]
@@ -119,13 +127,7 @@ def agent_estimator_messages(i, chihat, Ahat, chi0, A0, in_ptr, in_src, in_weigh
     keeps being propagated while it is stale; it is just not used.
     """
     m = chihat.shape[1]
-    for a in range(m):
-        s = 0.0
-        for b in range(m):
-            s += Ahat[i, a, b] * chihat[i, b]
-        dchihat[i, a] = s
-        for b in range(m):
-            dAhat[i, a, b] = 0.0
+    _own_prediction(i, chihat, Ahat, dchihat, dAhat)
     for e in range(in_ptr[i], in_ptr[i + 1]):
         if sampled:
             for a in range(m):

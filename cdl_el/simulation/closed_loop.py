@@ -234,9 +234,7 @@ class ClosedLoop:
                     chi[:block_rows] = self.leader.states_on_grid(step * dt, 0.5 * dt, block_rows)
                     iw[kn.I_BLOCK] = step
                 if channel is not None:
-                    channel.now = step
-                    if channel.schedule_switches(step):
-                        channel.update(step)
+                    channel.begin_step(step)
                 while pending and pending[0][0] <= step:
                     pending.pop(0)[1]()
                 if channel is not None:

@@ -184,9 +184,7 @@ def simulate(plant: Plant, leader: Leader, graph: Graph, network: LatticeRBF, ga
     for step in range(steps + 1):
         t = step * dt
         if channel is not None:
-            channel.now = step
-            if channel.schedule_switches(step):
-                channel.update(step)
+            channel.begin_step(step)
         while pending and pending[0][0] <= step:
             pending.pop(0)[1]()
         if channel is not None:
