@@ -36,8 +36,8 @@ def _learned(run_dir: Path) -> dict[str, np.ndarray]:
 
 @pytest.mark.slow
 def test_local_cluster_sweep_equals_single_runs(tmp_path, capsys):
-    """A 2 x 2 grid x 2 seeds on a LocalCluster of 2 workers: 8 case directories; each one's
-    learned/ equals ``cdl-el run`` of the same case bit for bit, and the results table
+    """A 2 x 2 grid x 2 seeds on a LocalCluster of 2 workers: 8 case directories; every
+    one's learned/ equals ``cdl-el run`` of the same case bit for bit, and the results table
     (csv and parquet) equals each case's metrics.json."""
     out = tmp_path / "study"
     assert main(["sweep", *GRID, *COMMON, "--workers", "2", "--out", str(out),
@@ -63,16 +63,17 @@ def test_local_cluster_sweep_equals_single_runs(tmp_path, capsys):
     a, b = (table.set_index("case").loc[f"lambda=1.5_sigma=0.001_seed={s}",
                                         "learned_H_relative_rms_max"] for s in (0, 1))
     assert a != b
-    for case, lam, sigma, seed in (("lambda=1.5_sigma=0.001_seed=0", 1.5, 0.001, 0),
-                                   ("lambda=2.5_sigma=0.01_seed=1", 2.5, 0.01, 1)):
+    for _, row in table.iterrows():  # every case, as `cdl-el run` of the same options
+        case = row["case"]
         single = tmp_path / f"single-{case}"
-        assert main(["--set", f"controller.lambda={lam}", "--set", f"controller.sigma={sigma}",
-                     "--seed", str(seed), "--duration", "4", "--heterogeneity", "0.2",
-                     "--no-figures", "--quiet", "--out", str(single)]) == 0
+        assert main(["--set", f"controller.lambda={row['controller.lambda']}", "--set",
+                     f"controller.sigma={row['controller.sigma']}", "--seed", str(row["seed"]),
+                     "--duration", "4", "--heterogeneity", "0.2", "--no-figures", "--quiet",
+                     "--out", str(single)]) == 0
         mine, theirs = _learned(out / "cases" / case), _learned(single)
         assert mine.keys() == theirs.keys() and mine
         for k in mine:
-            assert np.array_equal(mine[k], theirs[k]), k
+            assert np.array_equal(mine[k], theirs[k]), (case, k)
     assert (out / "figures" / "controller.lambda.png").is_file()
     assert (out / "figures" / "controller.sigma.png").is_file()
     assert "controller.lambda" in (out / "sweep.toml").read_text()
