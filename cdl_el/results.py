@@ -135,6 +135,16 @@ def _communication_report(scn: Scenario, res: SimulationResult,
     return report
 
 
+def _environment_warnings(scn: Scenario) -> list[str]:
+    """What the user asked of the world but that does nothing (one line each)."""
+    env = scn.environment
+    if env.joint_friction and not any(np.any(np.asarray(m.damping)) or
+                                      np.any(np.asarray(m.friction)) for m in scn.plant.models):
+        return ["environment.joint_friction is on, but the URDF gives every joint zero "
+                "damping and friction (<dynamics damping=... friction=...>): nothing changed"]
+    return []
+
+
 def _has_environment_term(scn: Scenario) -> bool:
     """The world adds something to the arm's air dynamics (space, water, friction)."""
     env = scn.environment
@@ -302,7 +312,8 @@ def evaluate(scn: Scenario, res: SimulationResult, mode: str) -> Evaluation:
         "events": [{**e, "t_applied": t} for e, t in zip(scn.events, scn.event_times(),
                                                             strict=True)],
         "communication": communication,
-        "warnings": ([communication["warning"]] if communication.get("warning") else []),
+        "warnings": ([communication["warning"]] if communication.get("warning") else [])
+                    + _environment_warnings(scn),
         "environment": {**scn.environment.describe(),
                         "torque_limit": cfg["controller"]["torque_limit"]},
         "consolidation": method,

@@ -52,7 +52,8 @@ from cdl_el.errors import CdlError, ConfigError
 BASE_COLUMNS = ("case", "seed", "status", "exit_code", "message", "wall_time_s",
                 "tracking_error_max_after_transient", "tracking_error_rms_last_two_periods_max",
                 "estimator_settling_time_max", "learned_H_relative_rms_max",
-                "learned_H_vector_relative_rms_max", "us_per_step", "config_hash", "skipped")
+                "learned_H_vector_relative_rms_max", "us_per_step", "judged", "config_hash",
+                "skipped")
 #: The metrics drawn against each grid key.
 PLOTTED = (("tracking_error_max_after_transient", "max tracking error after the transient "
                                                   "[rad]"),
@@ -141,15 +142,16 @@ def parse_seeds(text: str) -> list[int]:
     return seeds
 
 
-def check_grid_keys(grid: Mapping[str, Sequence[Any]]) -> None:
+def check_grid_keys(grid: Mapping[str, Sequence[Any]], seeds: Sequence[int] = (0,)) -> None:
     """Every key is a config key (section.name of :data:`~cdl_el.config.SCHEMA`), with at
-    least one value; the closest valid key is suggested."""
+    least one value; the closest valid key is suggested. A sweep over seeds alone needs two
+    seeds or more."""
     import difflib
 
     valid = [f"{s}.{k}" for s, keys in config_mod.SCHEMA.items() for k in keys]
-    if not grid:
-        raise ConfigError("--grid", "the sweep needs at least one --grid KEY=V1,V2,... (or "
-                                    "--seeds)")
+    if not grid and len(seeds) < 2:
+        raise ConfigError("--grid", "the sweep needs a --grid KEY=V1,V2,... or several seeds, "
+                                    "e.g. --grid controller.lambda=1,2,4 or --seeds 0..4")
     for key, values in grid.items():
         if key not in valid:
             close = difflib.get_close_matches(key, valid, n=1, cutoff=0.5)
@@ -248,7 +250,9 @@ def row_from_run(case: Case, run_dir: Path, wall: float, skipped: bool) -> dict[
            "learned_H_relative_rms_max": s["learned_H_relative_rms_max"],
            "learned_H_vector_relative_rms_max": (None if any(v is None for v in vec)
                                                  else max(vec)),
-           "us_per_step": m["us_per_step"], "skipped": skipped}
+           "us_per_step": m["us_per_step"], "skipped": skipped,
+           # a run shorter than metrics.transient is not judged (README, "What a run prints")
+           "judged": s.get("judged")}
     for a, v in zip(agents, vec, strict=True):
         row[f"learned_H_vector_relative_rms_agent_{a['agent']}"] = v
     return row
@@ -367,7 +371,7 @@ def execute_sweep(base: RunOptions, grid: Mapping[str, Sequence[Any]], seeds: Se
                   announce: Callable[[str], None] | None = None) -> Sweep:
     """Run (or resume) a study; see the module docstring."""
     _require_dask()
-    check_grid_keys(grid)
+    check_grid_keys(grid, seeds)
     if workers is not None and workers < 1:
         raise ConfigError("--workers", f"must be >= 1, got {workers}")
     base, out = _absolute(base), Path(out).resolve()
@@ -432,9 +436,10 @@ def execute_sweep(base: RunOptions, grid: Mapping[str, Sequence[Any]], seeds: Se
     if not interrupted:  # (a remote cluster may still be finishing cancelled tasks)
         _clean_partials(out)
     table = _write_results(out, [rows[c.id] for c in cases], list(grid))
+    # Nothing new ran and the figures exist: they stand as they are.
     drawn = all((out / "figures" / f"{_text(k)}.png").is_file() for k in grid)
     if not (drawn and table["skipped"].fillna(False).astype(bool).all()):
-        _write_figures(out, table, list(grid))  # (nothing new: the figures stand)
+        _write_figures(out, table, list(grid))
     runs = {c.id: Path(c.options.out) for c in cases
             if finished(Path(c.options.out), c.config_hash)}
     return Sweep(out, table, runs, interrupted)
@@ -567,13 +572,16 @@ def _write_figures(out: Path, table, keys: list[str]) -> None:
 
 def sweep(config: str | Path | None = None, *, grid: Mapping[str, Sequence[Any]],
           seeds: Sequence[int] = (0,), duration: float | None = None,
-          set: Mapping[str, Any] | None = None, out: str | Path = "sweep",
+          set: Mapping[str, Any] | None = None, out: str | Path | None = None,
           workers: int | None = None, scheduler: str | None = None, figures: bool = False,
           **arm_options: Any) -> Sweep:
     """Run a study from Python (``cdl-el sweep``'s API): the grid ``{dotted key: [values]}``
     times ``seeds``, each case a run with ``set``, ``duration`` and the arm options
     (``robot``, ``urdf``, ``agents``, ``environment``, ...) applied; ``figures``: each case
-    also writes its own figures."""
+    also writes its own figures; ``out`` None: ``sweeps/<scenario>-<hash>`` as the CLI.
+
+    The local cluster starts worker processes: in a script, call this under
+    ``if __name__ == "__main__":`` (Python's multiprocessing rule)."""
     from cdl_el.api import ARM_OPTIONS
 
     unknown = sorted(k for k in arm_options if k not in ARM_OPTIONS or k == "seed")
@@ -587,8 +595,9 @@ def sweep(config: str | Path | None = None, *, grid: Mapping[str, Sequence[Any]]
         if isinstance(values, (str, bytes)) or not hasattr(values, "__iter__"):
             raise ConfigError("grid", f"{key} must map to a list of values, got {values!r}")
     grid = {k: list(v) for k, v in grid.items()}
-    return execute_sweep(base, grid, list(seeds), Path(out), workers=workers,
-                         scheduler=scheduler)
+    seeds = list(seeds)
+    target = Path(out) if out is not None else default_out(base, grid, seeds)
+    return execute_sweep(base, grid, seeds, target, workers=workers, scheduler=scheduler)
 
 
 __all__ = ["Case", "Sweep", "build_cases", "execute_sweep", "parse_grid", "parse_seeds",

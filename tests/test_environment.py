@@ -189,6 +189,16 @@ def test_torque_limit_clips_what_the_arm_receives():
     assert np.allclose(plant.acceleration_per_agent(q[None], dq[None], tau[None])[0], want)
 
 
+def test_friction_on_an_arm_without_any_warns(tmp_path, capsys):
+    """joint_friction on a URDF whose joints declare zero damping and friction (the stock
+    UR5): the run says, in one warning line, that nothing changed."""
+    assert main(["--robot", "ur5", "--agents", "2", "--duration", "1", "--out",
+                 str(tmp_path / "run"), "--quiet", "--no-figures", "--set",
+                 "environment.joint_friction=true"]) == 0
+    err = capsys.readouterr().err
+    assert err.count("warning") == 1 and "zero damping and friction" in err
+
+
 # --- bad input ------------------------------------------------------------------------------
 @pytest.mark.parametrize(("args", "key"), [
     (["--environment", "mars"], "--environment"),

@@ -222,3 +222,15 @@ def test_ctrl_c_leaves_a_consistent_table(tmp_path):
     done = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr
     assert (pd.read_csv(out / "results.csv")["status"] == "completed").all()
+
+
+@pytest.mark.slow
+def test_a_sweep_over_seeds_alone(tmp_path):
+    """No --grid, several seeds: one case per seed (their arms differ), no grid figures."""
+    out = tmp_path / "study"
+    assert main(["sweep", "--seeds", "0..2", "--duration", "3", "--heterogeneity", "0.2",
+                 "--workers", "2", "--out", str(out), "--quiet", "--no-figures"]) == 0
+    table = pd.read_csv(out / "results.csv")
+    assert list(table["case"]) == ["seed=0", "seed=1", "seed=2"]
+    assert table["learned_H_relative_rms_max"].nunique() == 3
+    assert not table["judged"].any()  # 3 s is shorter than the transient

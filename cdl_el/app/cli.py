@@ -289,7 +289,7 @@ def summary_table(metrics: dict[str, Any]) -> str:
            else ""),
         f"{'agent':>5}  {'est. settle [s]':>15}  {'max |e| t>=' + format(s['transient'], 'g'):>14}s"
         f"  {'rms |e| last 2T':>15}  {'H online':>8}  {'H saved':>8}  {'loaded':>7}  "
-        "saved per joint (vs RNEA on the leader orbit)",
+        "saved per joint (vs the true H on the leader orbit)",
     ]
     locked = {tuple(a.get("locked_joints", {}).items()) for a in metrics["agents"]}
     for group in sorted(locked):
@@ -335,6 +335,8 @@ def summary_table(metrics: dict[str, Any]) -> str:
             f"agent {a['agent']} "
             + ("never" if a.get("last_path_time") is None else f"{a['last_path_time']:g} s")
             + (" / yes" if a.get("estimator_converged") else " / no")
+            + "".join(f" (no path {lo:g}-" + ("end" if hi is None else f"{hi:g}") + " s)"
+                      for lo, hi in a.get("leader_outages") or [])
             for a in metrics["agents"]))
     if s.get("torque_saturation_fraction_max") is not None:
         lines.append("torque saturated (fraction of records, per joint): " + "; ".join(
@@ -370,7 +372,7 @@ def sweep_command(argv: list[str]) -> int:
 
     grid = sweep_mod.parse_grid(args.grid)
     seeds = sweep_mod.parse_seeds(args.seeds)
-    sweep_mod.check_grid_keys(grid)
+    sweep_mod.check_grid_keys(grid, seeds)
     if args.workers is not None and args.workers < 1:
         raise ConfigError("--workers", f"must be >= 1, got {args.workers}")
     if args.workers is not None and args.scheduler is not None:
