@@ -77,6 +77,17 @@ def agent_estimator(i, chihat, Ahat, chi0, A0, in_ptr, in_src, in_weight, beta1,
                     dAhat[i, a, b] += w2 * (Ahat[j - 1, a, b] - Ahat[i, a, b])
 
 
+@njit(cache=True, inline="always")
+def _own_second_derivative(i, chihat, Ahat, dchihat, dAhat, out):
+    """Agent i's own term of chihat_i'': Ahat_i' chihat_i + Ahat_i chihat_i'."""
+    m = chihat.shape[1]
+    for a in range(m):
+        s = 0.0
+        for b in range(m):
+            s += dAhat[i, a, b] * chihat[i, b] + Ahat[i, a, b] * dchihat[i, b]
+        out[i, a] = s
+
+
 @njit(cache=True)
 def estimator_second_derivative(
     chihat: NDArray,
@@ -97,11 +108,7 @@ def estimator_second_derivative(
     """
     N, m = chihat.shape
     for i in range(N):
-        for a in range(m):
-            s = 0.0
-            for b in range(m):
-                s += dAhat[i, a, b] * chihat[i, b] + Ahat[i, a, b] * dchihat[i, b]
-            out[i, a] = s
+        _own_second_derivative(i, chihat, Ahat, dchihat, dAhat, out)
         for e in range(in_ptr[i], in_ptr[i + 1]):
             j = in_src[e]
             w1 = beta1 * in_weight[e]
@@ -161,11 +168,7 @@ def estimator_second_derivative_messages(chihat, Ahat, dchihat, dAhat, dchi0, in
     held value's own derivative ``dheld[e]`` (sampled)."""
     N, m = chihat.shape
     for i in range(N):
-        for a in range(m):
-            s = 0.0
-            for b in range(m):
-                s += dAhat[i, a, b] * chihat[i, b] + Ahat[i, a, b] * dchihat[i, b]
-            out[i, a] = s
+        _own_second_derivative(i, chihat, Ahat, dchihat, dAhat, out)
         for e in range(in_ptr[i], in_ptr[i + 1]):
             if use[e] == 0:
                 continue
