@@ -64,13 +64,11 @@ def settings(cfg: dict[str, Any], graph: Graph) -> CommunicationSettings:
     """From a resolved config and its graph (the schedule's sets as masks over its edges)."""
     g, sim = cfg["graph"], cfg["simulation"]
     dt = sim["dt"]
-    index = {(s, t): e for e, (s, t) in enumerate(zip(graph.in_src, graph.in_dst,
-                                                      strict=True))}
     sched = []
     for k, item in enumerate(g["schedule"] or []):
-        mask = np.zeros(len(index), dtype=bool)
+        mask = np.zeros(len(graph.in_src), dtype=bool)
         for edge in item["edges"]:
-            mask[index[(int(edge[0]), int(edge[1]))]] = True
+            mask[graph.in_edge(int(edge[0]), int(edge[1]))] = True
         dwell = int(round(item["dwell"] / dt))
         if dwell < 1 or abs(dwell * dt - item["dwell"]) > 1e-9 * max(1.0, item["dwell"]):
             raise ConfigError(f"graph.schedule[{k}].dwell", f"{item['dwell']:g} s is not a "
@@ -112,7 +110,6 @@ class Channel:
         self.tau = np.full(N + 1, -np.inf)
         self.tau[0] = np.inf
         self._cycle = sum(d for _, d in self.config.schedule)
-        self._last_time = 0.0
         #: per agent, the intervals [lost, regained] (regained None: to the end) during
         #: which the graph of up edges had no path from the leader to it
         self.outages: list[list[list[float | None]]] = [[] for _ in range(N)]
@@ -120,11 +117,6 @@ class Channel:
         self.up_log: list[tuple[float, NDArray]] = []
 
     # --- the topology --------------------------------------------------------------------
-    def edge_index(self, source: int, target: int) -> int:
-        hits = np.nonzero((self.graph.in_src == source) & (self.graph.in_dst == target))[0]
-        if not len(hits):
-            raise KeyError((source, target))
-        return int(hits[0])
 
     def _schedule_mask(self, step: int) -> NDArray | None:
         if not self.config.schedule:
@@ -165,36 +157,23 @@ class Channel:
         if self.agents_down:
             up &= ~np.isin(self.graph.in_src, list(self.agents_down))
         t = step * self.config.dt
-        if self.config.period_steps == 0:
-            self._freeze(t)
         self.up = up
         self.changed = True
         if self.up_log and self.up_log[-1][0] == t:
             self.up_log[-1] = (t, up.copy())
         else:
             self.up_log.append((t, up.copy()))
-        self._log_outages(t)
+        reach = self.reachable()
+        self._log_outages(t, reach)
         if self.config.period_steps == 0:
-            self._propagate_continuous(t)
+            self._propagate_continuous(t, reach)
 
     def reachable(self, up: NDArray | None = None) -> NDArray:
         """Nodes 0..N with a path from the leader over the edges up now (or in ``up``)."""
-        N = self.graph.num_agents
-        up = self.up if up is None else up
-        src, dst = self.graph.in_src[up], self.graph.in_dst[up]
-        reach = np.zeros(N + 1, dtype=bool)
-        reach[0] = True
-        for _ in range(N):
-            new = reach.copy()
-            new[dst[reach[src]]] = True
-            if (new == reach).all():
-                break
-            reach = new
-        return reach
+        return self.graph.reachable(self.up if up is None else up)
 
-    def _log_outages(self, t: float) -> None:
-        reach = self.reachable()[1:]
-        for i, ok in enumerate(reach):
+    def _log_outages(self, t: float, reach: NDArray) -> None:
+        for i, ok in enumerate(reach[1:]):
             spans = self.outages[i]
             lost = bool(spans) and spans[-1][1] is None
             if not ok and not lost:
@@ -204,7 +183,9 @@ class Channel:
 
     def link(self, source: int, target: int, up: bool) -> None:
         """The edge source -> target goes down / comes back up now."""
-        e = self.edge_index(source, target)
+        e = self.graph.in_edge(source, target)
+        if e is None:
+            raise KeyError((source, target))
         (self.links_down.discard if up else self.links_down.add)(e)
         self.update(self.now)
 
@@ -230,7 +211,6 @@ class Channel:
         src, dst = self.graph.in_src[deliver], self.graph.in_dst[deliver]
         np.maximum.at(self.tau, dst, old[src])
         self.tau[0] = np.inf
-        self._last_time = t
         return deliver
 
     # --- freshest leader information (continuous messages) -------------------------------
@@ -239,19 +219,19 @@ class Channel:
         live = np.isinf(self.tau[1:]) & (self.tau[1:] > 0)
         self.tau[1:][live] = t
 
-    def _propagate_continuous(self, t: float) -> None:
-        """With the new set of up edges: agents reachable from the leader are live, the
-        others keep the freshest value reachable from their (frozen) neighbours."""
+    def _propagate_continuous(self, t: float, reach: NDArray) -> None:
+        """At time t the up edges changed: live agents hold the leader's state of t; those
+        ``reach`` able from the leader now are live, the others keep the freshest value
+        reachable from their (frozen) neighbours."""
+        self._freeze(t)
         N = self.graph.num_agents
         src, dst = self.graph.in_src[self.up], self.graph.in_dst[self.up]
-        reach = self.reachable()
         self.tau[reach] = np.inf
         for _ in range(N):
             before = self.tau.copy()
             np.maximum.at(self.tau, dst, self.tau[src])
             if np.array_equal(before, self.tau):
                 break
-        self._last_time = t
 
     def freshest(self, t_end: float) -> NDArray:
         """tau_i at the end of the run [s] for agents 1..N (-inf: never heard the leader)."""
@@ -287,11 +267,11 @@ def build_channel(cfg: dict[str, Any], graph: Graph) -> Channel | None:
 
 def check_graph_events(events: Sequence[dict[str, Any]], graph: Graph) -> None:
     """A link event must name an edge of the graph (one line naming the event)."""
-    edges = set(zip(graph.in_src.tolist(), graph.in_dst.tolist(), strict=True))
     for k, event in enumerate(events):
         if event["kind"] in ("link_down", "link_up"):
             src, dst = event["edge"]
-            if (src, dst) not in edges:
+            if graph.in_edge(src, dst) is None:
+                edges = zip(graph.in_src.tolist(), graph.in_dst.tolist(), strict=True)
                 raise ConfigError(f"events[{k}].edge", f"{src} -> {dst} is not an edge of the "
                                                        f"graph (edges: "
                                                        + ", ".join(f"{a}->{b}" for a, b in

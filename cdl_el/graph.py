@@ -73,32 +73,45 @@ class Graph:
             seen.add((src, dst))
             triples.append((src, dst, weight))
         self.edges = triples
-        self._check_assumption_2()
         order = sorted(triples, key=lambda e: (e[1], e[0]))
         self.in_src = np.array([e[0] for e in order], dtype=np.int64)
         self.in_dst = np.array([e[1] for e in order], dtype=np.int64)
         self.in_weight = np.array([e[2] for e in order], dtype=float)
         counts = np.bincount([e[1] for e in order], minlength=N + 1)[1:]
         self.in_ptr = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+        self._check_assumption_2()
 
     def _check_assumption_2(self) -> None:
-        children: dict[int, list[int]] = {}
-        for src, dst, _ in self.edges:
-            children.setdefault(src, []).append(dst)
-        reached = {0}
-        frontier = [0]
-        while frontier:
-            node = frontier.pop()
-            for child in children.get(node, []):
-                if child not in reached:
-                    reached.add(child)
-                    frontier.append(child)
-        missing = sorted(set(range(1, self.num_agents + 1)) - reached)
+        reach = self.reachable()
+        missing = [i for i in range(1, self.num_agents + 1) if not reach[i]]
         if missing:
             raise GraphError(
                 f"graph violates Assumption 2: agent(s) {missing} cannot hear the leader "
-                f"(reachable from node 0: {sorted(reached)}); add an edge into them"
+                f"(reachable from node 0: {np.nonzero(reach)[0].tolist()}); add an edge into "
+                "them"
             )
+
+    def reachable(self, up: NDArray | None = None) -> NDArray:
+        """(N + 1,) bool: the nodes with a directed path from the leader (node 0 included),
+        over every edge, or over the in-edges (CSR order) where the mask ``up`` is true."""
+        src, dst = (self.in_src, self.in_dst) if up is None else (self.in_src[up],
+                                                                   self.in_dst[up])
+        reach = np.zeros(self.num_agents + 1, dtype=bool)
+        reach[0] = True
+        for _ in range(self.num_agents):
+            new = reach.copy()
+            new[dst[reach[src]]] = True
+            if (new == reach).all():
+                break
+            reach = new
+        return reach
+
+    def in_edge(self, source: int, target: int) -> int | None:
+        """The CSR index of the edge source -> target, or None if the graph has none."""
+        lo, hi = self.in_ptr[target - 1], self.in_ptr[target]
+        hits = np.nonzero(self.in_src[lo:hi] == source)[0] if 1 <= target <= \
+            self.num_agents else []
+        return int(lo + hits[0]) if len(hits) else None
 
     def adjacency(self) -> NDArray:
         """Dense (N, N+1) matrix [a_ij], row i-1 = agent i, column j = node j."""

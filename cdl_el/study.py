@@ -482,9 +482,9 @@ def _sweep_toml(base: RunOptions, grid, seeds, workers, scheduler) -> str:
         opts["set"] = {k: v for k, v in base.overrides}
     opts["figures"] = base.figures
     doc["run"] = opts
-    doc["engine"] = {"workers": workers, "scheduler": scheduler} if (
-        workers or scheduler) else {"local": True}
-    doc["engine"] = {k: v for k, v in doc["engine"].items() if v is not None}
+    engine = {k: v for k, v in (("workers", workers), ("scheduler", scheduler))
+              if v is not None}
+    doc["engine"] = engine or {"local": True}
     doc["command"] = sys.argv
     return tomli_w.dumps(doc)
 

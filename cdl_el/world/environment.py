@@ -138,6 +138,12 @@ class Environment:
         """The gravity vector of the world [m/s^2]: the model's, or zero in space."""
         return np.zeros(3) if self.preset == "space" else np.array(model.gravity.linear)
 
+    def link_volume(self, mass: float) -> tuple[float, float]:
+        """(V_l, A_l) of a link of ``mass`` [kg]: m / rho_l [m^3] and V^(2/3) [m^2]; zero for
+        a massless body."""
+        volume = mass / self.link_density if mass > 0 else 0.0
+        return volume, volume ** (2.0 / 3.0)
+
     def describe(self) -> dict[str, Any]:
         """What ``metrics.json`` records: the parameters that act in this preset."""
         out = asdict(self)
@@ -217,8 +223,7 @@ def pinocchio_external_forces(model: pin.Model, data: pin.Data, q: NDArray, v: N
         p = placement.translation + R @ c
         twist = data.v[j]  # local frame
         velocity = R @ (twist.linear + np.cross(twist.angular, c))
-        volume = mass / env.link_density
-        area = volume ** (2.0 / 3.0)
+        volume, area = env.link_volume(mass)
         s = submerged_fraction(float(p[2]), env.surface)
         f_world = (-s * env.fluid_density * volume * g
                    - 0.5 * s * env.fluid_density * env.drag_coefficient * area
@@ -292,8 +297,7 @@ class EnvironmentForces:
             inertia = model.inertias[j]
             row[MASS] = inertia.mass
             row[COM:COM + 3] = inertia.lever
-            volume = inertia.mass / self.env.link_density if inertia.mass > 0 else 0.0
-            row[VOL], row[AREA] = volume, volume ** (2.0 / 3.0)
+            row[VOL], row[AREA] = self.env.link_volume(inertia.mass)
 
     def __call__(self, q: NDArray, dq: NDArray, agents: slice = slice(None)) -> NDArray:
         """tau_env for samples (..., N, n) of q, q' (the controller's angles) [N m]; with
