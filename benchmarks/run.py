@@ -95,11 +95,11 @@ def _simulate(raw: dict, evaluate: bool = True) -> tuple[dict, object, object]:
     rss0 = _rss_mb()
     t0 = time.perf_counter()
     res = scn.closed_loop().run(sim["duration"], sim["dt"], scn.record_every, scn.window,
-                                sim["divergence_bound"])
+                                sim["divergence_bound"], processes=scn.processes())
     t_sim = time.perf_counter() - t0
     ev = evaluate_run(scn, res, cfg["controller"]["mode"]) if evaluate else None
     wall = time.perf_counter() - t0
-    out = {"wall_s": wall, "sim_s": t_sim, "steps": res.steps,
+    out = {"wall_s": wall, "sim_s": t_sim, "steps": res.steps, "processes": scn.processes(),
            "us_per_step": 1e6 * t_sim / res.steps, "status": res.status,
            "peak_rss_mb": _rss_mb(), "rss_before_run_mb": rss0, "agents": scn.N, "dof": scn.n,
            "state_mb": res.extra["state_bytes"] / 2**20}

@@ -285,7 +285,7 @@ def execute(options: RunOptions, scenario: Scenario | None = None, *,
                    progress=None if progress is None else (lambda t: progress(t, duration)),
                    should_stop=should_stop, monitor=monitor, timeline=scn.timeline(channel),
                    leakage_off_at=scn.window[0] if best else None, noise=scn.sensor_noise(),
-                   channel=channel)
+                   channel=channel, processes=scn.processes())
     if progress is not None and res.status != "completed":
         progress(duration, duration)  # the end, for a progress bar to close
     evaluating = time.perf_counter()

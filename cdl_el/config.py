@@ -342,6 +342,7 @@ SCHEMA: dict[str, dict[str, tuple[Checker, Any]]] = {
         "record_rate": (real(0.0, strict_lo=True), 100.0),
         "seed": (integer(0), 0),
         "divergence_bound": (real(0.0, strict_lo=True), 1e3),
+        "processes": (or_literal(integer(1), AUTO), AUTO),
     },
     "learning": {
         "window": (window(), "last_third"),

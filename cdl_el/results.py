@@ -326,6 +326,7 @@ def evaluate(scn: Scenario, res: SimulationResult, mode: str) -> Evaluation:
         # Kernel compilation (or loading it from numba's cache) is timed apart: us_per_step
         # is the simulation alone.
         "compile_time_s": res.compile_time,
+        "processes": res.extra.get("processes", 1),
         "us_per_step": 1e6 * res.wall_time / max(res.steps, 1),
         "seed": cfg["simulation"]["seed"],
         "versions": versions(),

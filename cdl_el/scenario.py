@@ -28,6 +28,7 @@ from cdl_el.learner.features import pack_z
 from cdl_el.learner.gains import Gains
 from cdl_el.learner.rbf import LatticeRBF, TrajectoryRBF
 from cdl_el.simulation.closed_loop import ClosedLoop
+from cdl_el.simulation.shares import available_processes
 from cdl_el.world.environment import Environment, SensorNoise
 from cdl_el.world.heterogeneity import scale_urdf
 from cdl_el.world.plant import Plant
@@ -125,6 +126,13 @@ class Scenario:
             return None
         return SensorNoise(self.N, self.n, env.noise_q, env.noise_dq,
                            self.config["simulation"]["seed"])
+
+    def processes(self) -> int:
+        """How many processes integrate the arms (``simulation.processes``; "auto": one per
+        CPU this process may use, :func:`cdl_el.simulation.shares.available_processes`), at
+        most one per agent. The numbers do not depend on it."""
+        wanted = self.config["simulation"]["processes"]
+        return min(self.N, available_processes() if wanted == AUTO else int(wanted))
 
     def closed_loop(self, W0: list[np.ndarray] | np.ndarray | None = None, adapt: bool = True,
                     centers0: list[np.ndarray] | None = None) -> ClosedLoop:

@@ -298,7 +298,8 @@ def run_case(case: Case) -> dict[str, Any]:
         shutil.rmtree(out)
     started = time.perf_counter()
     try:
-        with threadpool_limits(limits=1):
+        # A worker is one core of the study already: its runs stay in its process.
+        with threadpool_limits(limits=1), _environment(CDL_EL_PROCESSES="1"):
             execute(case.options)
     except CdlError as exc:
         return _failed_row(case, "error", str(exc), time.perf_counter() - started)
@@ -315,6 +316,21 @@ def run_case(case: Case) -> dict[str, Any]:
         return row_from_run(case, out, wall, skipped=False)
     except (OSError, ValueError, KeyError) as exc:
         return _failed_row(case, "failed", f"{type(exc).__name__}: {exc}", wall)
+
+
+@contextlib.contextmanager
+def _environment(**values: str):
+    """Environment variables set for the duration of a block, restored after it."""
+    before = {k: os.environ.get(k) for k in values}
+    os.environ.update(values)
+    try:
+        yield
+    finally:
+        for k, v in before.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
 
 
 # --- the engine -----------------------------------------------------------------------------

@@ -48,7 +48,8 @@ LEADER_ROWS = 2 * LEADER_BLOCK + 1
 #   noise      the sensors' error of this step [n_q (N n) | n_dq (N n)] (zero without noise)
 #   meas       what the controller measures at this stage: [q | q'] of xs plus noise
 #   S, S_full  features per stage (4, N, SP): a lattice's factors (SP = m nodes) or S itself
-#              (SP = P); S_full: scratch for a lattice's full features
+#              (SP = P); S_full: a lattice's full features per stage (4, N, P), kept for
+#              the step's weight update
 #   G          -Gamma_j r per stage (4, N, n); rk: rk4_weight_coefficients per joint (n, 4, 6)
 #   tau, e, r, y, dxhat, d2xhat   per-agent signals of the last stage; z: per-agent scratch
 #   par        float scalars (P_*); K (n,), A0 (m, m), chi (leader states, rows of m)
@@ -80,13 +81,16 @@ J_PTR, J_SRC, J_ACT, J_DELIVER, J_LAST_RX, J_USE = range(len(_INT_FIELDS))
 # the first diverged agent (1-based) in BAD_AGENT.
 (I_N, I_n, I_P, I_ADAPT, I_XHAT2, I_KIND, I_REC_EVERY, I_GROW, I_BLOCK, I_K_REC, I_N_WIN,
  I_N_REC, I_PMAX, I_NODES, I_EDGES, I_SP, I_BAD_AGENT, I_COMM, I_PERIOD, I_PREDICT,
- I_TIMEOUT, I_EXCHANGE) = range(22)
+ I_TIMEOUT, I_EXCHANGE, I_OWN_LO, I_OWN_HI) = range(24)
 # Then the offsets of the float fields (one more: the end of the last field), and of the
 # int fields, which follow in iw.
 # I_COMM: layer 1 over the channel of SPEC 8 (0: the paper's ideal network); I_PERIOD: steps
 # between exchanges (0: continuous); I_PREDICT: the "predict" hold; I_TIMEOUT: steps a held
 # value stays usable; I_EXCHANGE: set by the caller for a step at which messages go out.
-I_FOFF = 23
+# I_OWN_LO, I_OWN_HI: the agents [lo, hi) whose arms this workspace integrates (layer 2,
+# weights, the plant's q''); layer 1, which needs every agent's estimate, runs for all.
+# The whole network by default; one share of it when agents are split over processes.
+I_FOFF = 25
 I_IOFF = I_FOFF + len(_FLOAT_FIELDS) + 1
 I_HEAD = I_IOFF + len(_INT_FIELDS) + 1
 # Float scalars of the "par" field.
@@ -262,12 +266,14 @@ def _agent(fw, iw, stage, step, kout, i):
             par[P_BETA1], par[P_BETA2], _i(iw, J_USE), iw[I_PERIOD] > 0, iw[I_PREDICT] != 0,
             _at(fw, iw[I_FOFF + F_HELD_S], (E, m)), _at(fw, iw[I_FOFF + F_HELD_A], (E, m, m)),
             kchi, kA, _at(fw, iw[I_FOFF + F_HELD_K] + stage * E * m, (E, m)))
+    if i < iw[I_OWN_LO] or i >= iw[I_OWN_HI]:
+        return  # another process integrates this arm
     if iw[I_KIND] == 0:
         agent_input(i, q, dq, z)
         oS = iw[I_FOFF + F_S]
         g = _at(fw, oS + (stage * N + i) * SP, (m, nodes))
         lattice_factors(z, grid, inv_eta2, g)
-        S = _at(fw, iw[I_FOFF + F_SFULL], (P,))
+        S = _at(fw, iw[I_FOFF + F_SFULL] + (stage * N + i) * P, (P,))
         lattice_product(g, S)
         if adapt:
             for t in range(stage):
@@ -293,40 +299,35 @@ def _agent(fw, iw, stage, step, kout, i):
             G[i, j] = weight_drive(Gam[j], r[i, j])
         y[i, j] = acc
         tau[i, j] = torque(acc, K[j], r[i, j])
+    if adapt and stage == 3:
+        # The step's last use of agent i's What is above: advance it now, while its
+        # weights and features are in cache (no other agent reads them).
+        _advance_agent_weights(fw, iw, i)
 
 
-@njit(cache=True, fastmath={"reassoc"})
-def _advance_weights(fw, iw):
-    """What <- A_end What + sum_t C_t G_t S_t^T: RK4's weight update (see :func:`_rhs`)."""
-    N, n, P, SP = iw[I_N], iw[I_n], iw[I_P], iw[I_SP]
-    m = 2 * n
+@njit(cache=True, fastmath={"reassoc"}, inline="always")
+def _advance_agent_weights(fw, iw, i):
+    """Agent i's What <- A_end What + sum_t C_t G_t S_t^T: RK4's weight update at the end
+    of a step (see :func:`_rhs`), from the four stages' features and G."""
+    N, n, P = iw[I_N], iw[I_n], iw[I_P]
     oW = state_offsets(N, n)[3]
-    W = _at(fw, iw[I_FOFF + F_X] + oW, (N, n, P))
-    S_all = _at(fw, iw[I_FOFF + F_S], (4, N, SP))
+    W = _at(fw, iw[I_FOFF + F_X] + oW + i * n * P, (n, P))
+    # The stages' full features: a lattice's kept in S_full, a trajectory network's in S.
+    lattice = iw[I_KIND] == 0
+    S_all = _at(fw, iw[I_FOFF + (F_SFULL if lattice else F_S)], (4, N, P))
     G_all = _at(fw, iw[I_FOFF + F_G], (4, N, n))
     rk = _at(fw, iw[I_FOFF + F_RK], (n, 4, 6))
-    lattice = iw[I_KIND] == 0
-    nodes = iw[I_NODES]
-    oS, oF = iw[I_FOFF + F_S], iw[I_FOFF + F_SFULL]
-    active = _i(iw, J_ACT)
-    for i in range(N):
-        Pi = active[i]
-        if lattice:  # rebuild the four stages' features from their factors
-            full = _at(fw, oF, (4, P))
-            for t in range(4):
-                lattice_product(_at(fw, oS + (t * N + i) * SP, (m, nodes)), full[t])
-            s0, s1, s2, s3 = full[0], full[1], full[2], full[3]
-        else:
-            s0, s1, s2, s3 = S_all[0, i], S_all[1, i], S_all[2, i], S_all[3, i]
-        for j in range(n):
-            a = rk[j, 0, 5]
-            g0 = rk[j, 1, 5] * G_all[0, i, j]
-            g1 = rk[j, 2, 5] * G_all[1, i, j]
-            g2 = rk[j, 3, 5] * G_all[2, i, j]
-            g3 = rk[j, 3, 4] * G_all[3, i, j]
-            w = W[i, j]
-            for p in range(Pi):
-                w[p] = a * w[p] + (g0 * s0[p] + g1 * s1[p]) + (g2 * s2[p] + g3 * s3[p])
+    Pi = _i(iw, J_ACT)[i]
+    s0, s1, s2, s3 = S_all[0, i], S_all[1, i], S_all[2, i], S_all[3, i]
+    for j in range(n):
+        a = rk[j, 0, 5]
+        g0 = rk[j, 1, 5] * G_all[0, i, j]
+        g1 = rk[j, 2, 5] * G_all[1, i, j]
+        g2 = rk[j, 3, 5] * G_all[2, i, j]
+        g3 = rk[j, 3, 4] * G_all[3, i, j]
+        w = W[j]
+        for p in range(Pi):
+            w[p] = a * w[p] + (g0 * s0[p] + g1 * s1[p]) + (g2 * s2[p] + g3 * s3[p])
 
 
 def weight_tables(h: float, Gamma: NDArray, sigma: NDArray, adapt: bool, n: int) -> NDArray:
@@ -546,25 +547,26 @@ def stage_kernel(fw, iw, acc, stage, step) -> int:
     """Everything one RK4 stage needs besides the plant, for every agent.
 
     ``acc`` is the plant's q'' at the previous stage (stage 0: at the previous step's last
-    stage), which completes that stage's derivative. Stage 0 also finishes the previous
-    step (x <- x + h/6 (k0 + 2 k1 + 2 k2 + k3), the weights by :func:`_advance_weights`),
+    stage) of the agents the workspace owns (I_OWN_LO..I_OWN_HI), which completes that
+    stage's derivative. Stage 0 also finishes the previous
+    step (x <- x + h/6 (k0 + 2 k1 + 2 k2 + k3); each agent's weights were advanced at the
+    end of its stage 3, :func:`_advance_agent_weights`),
     allocates centres of a trajectory network,
     and records every ``record_every`` steps. Returns RECORDED, DIVERGED or STEPPED.
     """
     N, n = iw[I_N], iw[I_n]
     lo = N * n
+    own = lo + iw[I_OWN_LO] * n  # where the owned agents' q'' go
     if stage == 0:
         if step > 0:
             k3 = _f(fw, iw, F_K3)
-            for k in range(lo):
-                k3[lo + k] = acc[k]
+            for k in range(acc.size):
+                k3[own + k] = acc[k]
             x = _f(fw, iw, F_X)
             k0, k1, k2 = _f(fw, iw, F_K0), _f(fw, iw, F_K1), _f(fw, iw, F_K2)
             w = _f(fw, iw, F_PAR)[P_H] / 6.0
             for k in range(k0.size):
                 x[k] += w * (k0[k] + 2.0 * k1[k] + 2.0 * k2[k] + k3[k])
-            if iw[I_ADAPT] != 0:
-                _advance_weights(fw, iw)
             if iw[I_COMM] != 0 and iw[I_PERIOD] > 0 and iw[I_PREDICT] != 0:
                 held = _f(fw, iw, F_HELD)
                 E_m = held.size
@@ -586,8 +588,8 @@ def stage_kernel(fw, iw, acc, stage, step) -> int:
             return RECORDED if _record(fw, iw, step) else DIVERGED
         return STEPPED
     kprev = _f(fw, iw, F_K0 + stage - 1)
-    for k in range(lo):
-        kprev[lo + k] = acc[k]
+    for k in range(acc.size):
+        kprev[own + k] = acc[k]
     _rhs(fw, iw, stage, step, F_K0 + stage - 1, F_K0 + stage)
     return STEPPED
 
@@ -648,7 +650,7 @@ def workspace_sizes(N: int, n: int, P: int, *, lattice: bool, grid_size: int, pm
     sizes = {
         "x": oW + N * n * P, "k0": oW, "k1": oW, "k2": oW, "k3": oW, "xs": oW,
         "noise": 2 * N * n, "meas": 2 * N * n,
-        "tau": N * n, "S": 4 * N * SP, "S_full": 4 * P if lattice else 0, "G": 4 * N * n,
+        "tau": N * n, "S": 4 * N * SP, "S_full": 4 * N * P if lattice else 0, "G": 4 * N * n,
         "rk": n * 24, "e": N * n, "r": N * n, "y": N * n, "dxhat": N * m,
         "d2xhat": N * m, "z": N * (m + 4), "par": N_PAR, "K": n, "Gam": n, "A0": m * m,
         "chi": leader_rows * m, "grid": grid_size if lattice else m,
@@ -715,10 +717,10 @@ def build_workspace(x0: NDArray, N: int, n: int, P: int, *, h: float, gains, net
             "use": np.ones(E, dtype=np.int64)}
     fw, iw, fv, iv = pack_workspace(floats, ints)
     iw[[I_N, I_n, I_P, I_ADAPT, I_XHAT2, I_KIND, I_REC_EVERY, I_GROW, I_N_REC, I_PMAX,
-       I_NODES, I_EDGES, I_SP]] = (
+       I_NODES, I_EDGES, I_SP, I_OWN_LO, I_OWN_HI]] = (
         N, n, P, int(adapt), int(g.use_xhat2), kind, record_every,
         int(kind == 1 and net.allocate and adapt), n_rec, centers.shape[1],
-        grid.shape[1], graph.in_src.size, SP)
+        grid.shape[1], graph.in_src.size, SP, 0, N)
     if messages is not None:
         period, predict, timeout = messages
         iw[[I_COMM, I_PERIOD, I_PREDICT, I_TIMEOUT]] = (1, int(period), int(predict),

@@ -151,6 +151,7 @@ class ClosedLoop:
         leakage_off_at: float | None = None,
         noise: SensorNoise | None = None,
         channel: Channel | None = None,
+        processes: int = 1,
     ) -> SimulationResult:
         """Integrate for ``duration`` seconds; see :class:`SimulationResult`.
 
@@ -174,7 +175,41 @@ class ClosedLoop:
             channel: Layer 1's messages over an imperfect network (SPEC 8): which edges are
                 up and which deliver, decided per step before its first stage (after the
                 timeline's actions of that step); None: the paper's ideal network.
+            processes: Integrate the arms in this many processes (at most one per agent),
+                each a contiguous share of the agents, with the same numbers as one process
+                (:mod:`cdl_el.simulation.shares`). Layer 1 couples the agents only through
+                their estimates, which do not depend on the arms, so every process
+                integrates all of layer 1 and its own share of layer 2 and the plant, and
+                the processes never exchange anything until the end. Not with a
+                ``monitor``, which needs every arm at every record.
         """
+        args = (duration, dt, record_every, window, divergence_bound, progress, should_stop,
+                monitor, timeline, leakage_off_at, noise, channel)
+        if processes > 1 and self.N > 1 and monitor is None:
+            from cdl_el.simulation import shares
+
+            return shares.run_in_shares(self, args, min(processes, self.N))
+        return self.integrate(*args)
+
+    def integrate(
+        self,
+        duration: float,
+        dt: float,
+        record_every: int,
+        window: tuple[float, float] | None,
+        divergence_bound: float,
+        progress: Callable[[float], None] | None,
+        should_stop: Callable[[], bool] | None,
+        monitor: Callable[[float, NDArray, NDArray], None] | None,
+        timeline: list[tuple[int, Callable[[], None]]] | None,
+        leakage_off_at: float | None,
+        noise: SensorNoise | None,
+        channel: Channel | None,
+        share: tuple[int, int] | None = None,
+    ) -> SimulationResult:
+        """:meth:`run` in this process; with ``share = (lo, hi)``, the arms of agents
+        lo..hi-1 only (layer 1 of all): the records and weights of the other agents are then
+        meaningless."""
         N, n, P, m = self.N, self.n, self.P, self.m
         g, net, graph = self.gains, self.network, self.graph
         steps = int(round(duration / dt))
@@ -190,13 +225,20 @@ class ClosedLoop:
                 channel.config.period_steps, channel.config.predict,
                 channel.config.timeout_steps))
         fw, iw, fv, iv = ws.fw, ws.iw, ws.floats, ws.ints
+        lo, hi = (0, N) if share is None else share
+        iw[kn.I_OWN_LO], iw[kn.I_OWN_HI] = lo, hi
+        # Other processes' arms stand still here (q' = 0): nothing reads them, and a
+        # drifting q must not trip the divergence check.
+        dq_all = fv["x"][N * n : 2 * N * n].reshape(N, n)
+        dq_all[:lo] = 0.0
+        dq_all[hi:] = 0.0
         kind = iw[kn.I_KIND]
         x = fv["x"]
         chi = fv["chi"].reshape(-1, m)
         # The plant sees the stage state xs (q, q' are its first blocks) and the stage's tau.
         xq, xdq, tau = fv["xs"][: N * n], fv["xs"][N * n : 2 * N * n], fv["tau"]
         status, message = "completed", ""
-        accel = self.plant.bind(xq, xdq, tau)  # the plant: q'' at the stage state
+        accel = self.plant.bind(xq, xdq, tau, (lo, hi))  # the plant: q'' at the stage state
         kernel = kn.stage_kernel
         noise_now = fv["noise"]
         draw = noise.draw if noise is not None else None
@@ -205,7 +247,7 @@ class ClosedLoop:
             continuous = channel.config.period_steps == 0
             channel.now = 0
             channel.update(0)
-        acc = np.zeros(N * n)
+        acc = np.zeros((hi - lo) * n)
         block_start, block_rows = 0, 0
         # Compile (or load from numba's cache) the kernel and the plant's own compiled
         # parts before the clock starts: compile time is not simulation time.
@@ -226,8 +268,13 @@ class ClosedLoop:
         # The loop's only BLAS calls are the leader's per-block expm: one thread is plenty,
         # and OpenBLAS's idle workers would otherwise spin on a second core for the whole
         # run (a second run in parallel, e.g. a study on Dask, would lose that core).
+        # Steps with nothing but the four stages (no record, leader block, event, message
+        # or noise draw: stage 0 returns a code only on record steps) run in a tight inner
+        # loop: the loop's own Python costs as much as a stage's arithmetic.
+        every_step_special = channel is not None or draw is not None
+        step = 0
         with threadpool_limits(limits=1, user_api="blas"):
-            for step in range(steps + 1):
+            while True:
                 if 2 * (step - block_start) + 2 >= block_rows:
                     block_start = step
                     block_rows = 2 * min(kn.LEADER_BLOCK, steps - step + 1) + 1
@@ -275,6 +322,23 @@ class ClosedLoop:
                 acc = accel()
                 kernel(fw, iw, acc, 3, step)
                 acc = accel()
+                step += 1
+                if every_step_special:
+                    continue
+                special = min(steps, -(-step // record_every) * record_every,
+                              block_start + (block_rows - 1) // 2)
+                if pending:
+                    special = min(special, pending[0][0])
+                for plain in range(step, special):
+                    kernel(fw, iw, acc, 0, plain)
+                    acc = accel()
+                    kernel(fw, iw, acc, 1, plain)
+                    acc = accel()
+                    kernel(fw, iw, acc, 2, plain)
+                    acc = accel()
+                    kernel(fw, iw, acc, 3, plain)
+                    acc = accel()
+                step = max(step, special)
 
         wall = time.perf_counter() - started
         k_rec, n_window = int(iw[kn.I_K_REC]), int(iw[kn.I_N_WIN])

@@ -101,27 +101,17 @@ class Plant:
             for model in self.models:
                 model.gravity = pin.Motion.Zero()
         self.datas = [m.createData() for m in self.models]
-        per_group = max(1, MAX_MERGED_DOF // self.n)
-        self.groups: list[tuple[int, int, pin.Model, pin.Data, NDArray]] = []
-        for lo in range(0, self.N, per_group):
-            hi = min(self.N, lo + per_group)
-            merged = _prefixed(self.models[lo], f"agent{lo + 1}/")
-            for i in range(lo + 1, hi):
-                merged = pin.appendModel(merged, _prefixed(self.models[i], f"agent{i + 1}/"), 0,
-                                         pin.SE3.Identity())
-            self.groups.append((lo * self.n, hi * self.n, merged, merged.createData(),
-                                pin.neutral(merged)))
-        if environment.preset == "space":  # appendModel keeps the URDF's gravity
-            for group in self.groups:
-                group[2].gravity = pin.Motion.Zero()
-        self.merged, self.merged_data = self.groups[0][2], self.groups[0][3]
-        # Payload events change a tip link's inertia in place (in the agent's model and in
-        # its merged group), so bound ABA calls see them; the models as built are the base.
-        self._tips = [self._tip_joints(i) for i in range(self.N)]
-        self._base_inertia = [
-            (self.models[i].inertias[j].copy(), g[2].inertias[jg].copy())
-            for i, (j, (g, jg)) in enumerate(self._tips)]
+        # Payload events change a tip link's inertia in place, in the agent's own model and
+        # in every merged model that holds the agent, so bound ABA calls see them. Per agent:
+        # its tip joint, that joint's inertia as built, and (merged model, the joint's id
+        # there) of each merged model holding it.
+        self._tips = [self._tip_joint(i) for i in range(self.N)]
+        self._base_inertia = [self.models[i].inertias[j].copy()
+                              for i, j in enumerate(self._tips)]
+        self._in_merged: list[list[tuple[pin.Model, int]]] = [[] for _ in range(self.N)]
         self.payload = [0.0] * self.N
+        self.groups = self._merge(0, self.N)
+        self._shares: dict[tuple[int, int], list] = {}  # merged models per share (bind)
         self.forces = (EnvironmentForces(self.models, environment) if environment.forces
                        else None)
         self.torque_limit = (None if torque_limit is None else np.ascontiguousarray(
@@ -129,29 +119,47 @@ class Plant:
         # Continuous joints: the controller's coordinate is the angle; Pinocchio wants
         # (cos, sin). integrate(neutral, theta) maps one to the other for every joint type.
         self.continuous = any(g[2].nq != g[2].nv for g in self.groups)
-        self._single = len(self.groups) == 1 and not self.continuous
 
-    def _tip_joints(self, agent: int) -> tuple[int, tuple[tuple, int]]:
-        """The agent's tip joint (the deepest movable joint, whose child is the tip link) in
-        its own model, and its group with the same joint's index in the merged model."""
+    def _tip_joint(self, agent: int) -> int:
+        """The agent's tip joint in its own model: the deepest movable joint, whose child is
+        the tip link."""
         model = self.models[agent]
-        tip = max(range(1, model.njoints), key=lambda j: (len(model.supports[j]), j))
-        for group in self.groups:
-            lo, hi = group[0] // self.n, group[1] // self.n
-            if lo <= agent < hi:
-                return tip, (group, group[2].getJointId(f"agent{agent + 1}/" +
-                                                        model.names[tip]))
-        raise AssertionError(agent)  # pragma: no cover
+        return max(range(1, model.njoints), key=lambda j: (len(model.supports[j]), j))
+
+    def _merge(self, lo: int, hi: int) -> list[tuple[int, int, pin.Model, pin.Data, NDArray]]:
+        """Agents [lo, hi) in merged models of at most MAX_MERGED_DOF joints, as (first DOF,
+        end DOF, model, data, neutral configuration), registered for payload events."""
+        per_group = max(1, MAX_MERGED_DOF // self.n)
+        groups = []
+        for a in range(lo, hi, per_group):
+            b = min(hi, a + per_group)
+            # Every agent appended to an empty model, the first one too: an agent's
+            # placements then go through the same arithmetic in every merged model, so its
+            # q'' does not depend on which agents share its model (bit for bit).
+            merged = pin.Model()
+            for i in range(a, b):
+                merged = pin.appendModel(merged, _prefixed(self.models[i], f"agent{i + 1}/"),
+                                         0, pin.SE3.Identity())
+            if self.environment.preset == "space":  # appendModel keeps the URDF's gravity
+                merged.gravity = pin.Motion.Zero()
+            for i in range(a, b):
+                self._in_merged[i].append((merged, merged.getJointId(
+                    f"agent{i + 1}/" + self.models[i].names[self._tips[i]])))
+            groups.append((a * self.n, b * self.n, merged, merged.createData(),
+                           pin.neutral(merged)))
+        return groups
 
     def set_payload(self, agent: int, mass: float) -> None:
         """From now on agent ``agent`` (0-based) carries a point mass ``mass`` [kg] at the
         origin of its tip link (which is its tip joint's frame), besides anything its URDF
         already holds; 0 removes it."""
-        j, (group, jg) = self._tips[agent]
         extra = pin.Inertia(float(mass), np.zeros(3), np.zeros((3, 3)))
-        own, merged = self._base_inertia[agent]
-        self.models[agent].inertias[j] = own + extra
-        group[2].inertias[jg] = merged + extra
+        # A joint's inertia is in its own frame, the same in the agent's model and in a
+        # merged one (appendModel moves no body).
+        inertia = self._base_inertia[agent] + extra
+        self.models[agent].inertias[self._tips[agent]] = inertia
+        for merged, joint in self._in_merged[agent]:
+            merged.inertias[joint] = inertia
         self.payload[agent] = float(mass)
         if self.forces is not None:
             self.forces.refresh(agent)
@@ -159,9 +167,12 @@ class Plant:
     def _config(self, agent: int, theta: NDArray) -> NDArray:
         return self.robots[agent].configuration(theta)
 
-    def bind(self, q: NDArray, dq: NDArray, tau: NDArray) -> Callable[[], NDArray]:
+    def bind(self, q: NDArray, dq: NDArray, tau: NDArray,
+             agents: tuple[int, int] | None = None) -> Callable[[], NDArray]:
         """A zero-argument callable returning q'' (N n,) of every agent for the current
-        contents of the flat buffers ``q``, ``dq``, ``tau`` (they are read at each call).
+        contents of the flat buffers ``q``, ``dq``, ``tau`` (N n,) (they are read at each
+        call); with ``agents = (lo, hi)``, q'' ((hi - lo) n,) of agents lo..hi-1 only (one
+        share of the network, when its arms are integrated by several processes).
 
         For the simulator's hot loop: the views into the buffers are made once, so a call
         is only the ABA calls (one per merged group) and, with several groups, a
@@ -179,8 +190,18 @@ class Plant:
                 self.models, self.environment)
             prepare = forces.bind(q, dq, tau, limit, applied)
             tau = applied
-        if self._single:
-            aba = partial(pin.aba, self.merged, self.merged_data, q, dq, tau, *_CONVENTION)
+        groups = self.groups
+        if agents is not None and tuple(agents) != (0, self.N):
+            lo, hi = agents
+            if not 0 <= lo < hi <= self.N:
+                raise ValueError(f"agents {agents} is not a range of 0..{self.N}")
+            if (lo, hi) not in self._shares:
+                self._shares[lo, hi] = self._merge(lo, hi)
+            groups = self._shares[lo, hi]
+        if len(groups) == 1 and groups[0][2].nq == groups[0][2].nv:
+            lo, hi, merged, merged_data, _ = groups[0]
+            aba = partial(pin.aba, merged, merged_data, q[lo:hi], dq[lo:hi], tau[lo:hi],
+                          *_CONVENTION)
             if prepare is None:
                 return aba
 
@@ -190,7 +211,7 @@ class Plant:
 
             return with_environment
         parts = [(model, data, neutral, q[lo:hi], dq[lo:hi], tau[lo:hi], model.nq != model.nv)
-                 for lo, hi, model, data, neutral in self.groups]
+                 for lo, hi, model, data, neutral in groups]
         aba, integrate, concatenate = pin.aba, pin.integrate, np.concatenate
 
         def acceleration() -> NDArray:
