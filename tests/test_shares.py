@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 
@@ -47,7 +49,7 @@ def test_split_sizes_and_the_environment_override(monkeypatch):
         for parts in (1, 2, 3, 8):
             got = shares.split(N, parts)
             assert got[0][0] == 0 and got[-1][1] == N
-            assert all(a[1] == b[0] for a, b in zip(got, got[1:], strict=False))
+            assert all(a[1] == b[0] for a, b in itertools.pairwise(got))
             sizes = [hi - lo for lo, hi in got]
             assert len(got) == min(N, parts) and max(sizes) - min(sizes) <= 1
     monkeypatch.setenv("CDL_EL_PROCESSES", "1")

@@ -61,7 +61,7 @@ def run_in_shares(loop: ClosedLoop, args: tuple, processes: int) -> SimulationRe
     """:meth:`ClosedLoop.run` (``args``: its arguments up to ``channel``) with the agents
     split over ``processes`` processes."""
     shares = split(loop.N, processes)
-    progress, should_stop = args[5], args[6]
+    should_stop = args[6]
     # One page shared with the children: [flag, record count at which to stop].
     page = mmap.mmap(-1, mmap.PAGESIZE)
     flag = np.frombuffer(page, dtype=np.int64, count=2)
