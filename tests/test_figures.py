@@ -48,3 +48,42 @@ def test_joint_panels_on_a_grid_and_the_whole_run(arm_figures):
     log = figures["fig3_tracking_error"].axes[1]
     lo, hi = log.get_ylim()
     assert hi / lo <= 10 ** 5.5  # clipped, not down to the exact zero at t = 0
+
+
+def test_a_large_network_is_drawn_as_a_band_with_its_worst_agent():
+    """Beyond MAX_AGENT_LINES agents, every time plot shows the agents' min-max band, their
+    median and the agent that ends worst (named in the legend, here the one that ends
+    furthest off); the learned-dynamics figure the FIG6_WORST agents furthest off; the
+    legends stay short."""
+    import numpy as np
+
+    from cdl_el.app.plots import FIG6_WORST, MAX_AGENT_LINES, make_figures
+
+    N, n, T = 40, 2, 300
+    t = np.linspace(0.0, 30.0, T)
+    q_leader = np.stack([0.8 * np.sin(t), 0.8 * np.cos(t)], axis=1)
+    offset = np.linspace(0.01, 0.2, N)
+    offset[17] = 0.5  # agent 18 ends worst
+    q = q_leader[:, None, :] + offset[None, :, None] * np.exp(-0.01 * t)[:, None, None]
+    decay = np.exp(-t)[:, None] * np.linspace(1.0, 2.0, N)[None, :] + 1e-9
+    tr = {"t": t, "q": q, "q_leader": q_leader, "W_norm": np.abs(q), "chi_error": decay,
+          "A_error": decay}
+    H = np.ones((T, N, n))
+    Hh = H.copy()
+    Hh[:, [3, 9, 17, 21, 30]] += 1.0  # the saved models furthest off
+    orbit = {"t": t, "H_hat": Hh, "H_rnea": H}
+    metrics = {"summary": {"transient": 5.0, "tail_duration": 10.0}}
+    figures = make_figures(tr, metrics, orbit)
+    assert N > MAX_AGENT_LINES
+    for name in ("fig3_tracking_error", "fig4_joint_tracking", "fig5_weight_convergence",
+                 "estimator_errors"):
+        labels = [text.get_text() for legend in figures[name].legends
+                  for text in legend.get_texts()]
+        assert len(labels) <= 6, (name, labels)
+        assert any(f"agents 1-{N}" in label for label in labels)
+        assert any("median" in label for label in labels)
+    labels = [text.get_text() for text in figures["fig3_tracking_error"].legends[0].get_texts()]
+    assert "agent 18 (worst at the end)" in labels
+    labels = [text.get_text() for text in figures["fig6_learned_dynamics"].legends[0].get_texts()]
+    assert sorted({int(label.split()[1].rstrip(":")) for label in labels}) == [4, 10, 18, 22, 31]
+    assert len(labels) == 2 * FIG6_WORST

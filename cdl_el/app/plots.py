@@ -56,6 +56,12 @@ MIN_FONT = 7.5
 MAX_POINTS = 1500
 #: Line styles cycled over the agents with the colours, so identical agents stay visible.
 LINESTYLES = ("-", "--", "-.", ":")
+#: Agents drawn one line each at most; a larger network is drawn as the band its agents
+#: span (min to max), their median and the agent that ends worst: a thousand lines (and a
+#: thousand legend entries) show nothing more, and cost a minute to draw.
+MAX_AGENT_LINES = 10
+#: Agents of a larger network in the learned-dynamics figure: the ones furthest off.
+FIG6_WORST = 5
 
 
 def _decimated(t: np.ndarray) -> slice:
@@ -97,6 +103,27 @@ def make_figures(tr: dict[str, np.ndarray], metrics: dict,
     def style(i: int) -> dict:
         return {"color": colors[i], "ls": LINESTYLES[(i // 10 + i) % len(LINESTYLES)]}
 
+    banded = N > MAX_AGENT_LINES
+
+    def agents(ax, y: np.ndarray, label: str, log: bool = False, worst=None) -> None:
+        """Every agent's y (T, N) against the decimated time: one line each, or (many
+        agents) their band, median and the worst agent (largest final value unless
+        ``worst`` names it, 0-based)."""
+        if not banded:
+            for i in range(N):
+                ax.plot(td, y[:, i], lw=1, label=f"agent {i + 1}{label}", **style(i))
+        else:
+            k = int(np.nanargmax(np.abs(y[-1]))) if worst is None else worst
+            lo, hi = np.nanmin(y, axis=1), np.nanmax(y, axis=1)
+            ax.fill_between(td, lo, hi, color="C0", alpha=0.25, lw=0,
+                            label=f"agents 1-{N}{label}: min to max")
+            ax.plot(td, np.nanmedian(y, axis=1), color="C0", lw=1.2,
+                    label=f"median of {N} agents")
+            ax.plot(td, y[:, k], color="C3", lw=1,
+                    label=f"agent {k + 1} (worst at the end)")
+        if log:
+            ax.set_yscale("log")
+
     def subplots(rows: int, cols: int, width: float, height: float, **kw):
         fig = Figure(figsize=(width, height), layout="constrained")
         return fig, fig.subplots(rows, cols, squeeze=False, **kw)
@@ -131,9 +158,9 @@ def make_figures(tr: dict[str, np.ndarray], metrics: dict,
     # Fig. 3: tracking error per agent, linear and log.
     err = np.linalg.norm(tr["q"] - tr["q_leader"][:, None, :], axis=2)
     fig, axes = subplots(1, 2, 13, 4.2)
-    for i in range(N):
-        axes[0, 0].plot(td, err[every, i], lw=1, label=f"agent {i + 1}", **style(i))
-        axes[0, 1].semilogy(td, err[every, i], lw=1, **style(i))
+    worst_tracking = int(np.argmax(err[-1]))
+    agents(axes[0, 0], err[every], "")
+    agents(axes[0, 1], err[every], "", log=True)
     axes[0, 0].set(xlabel="time [s]", ylabel=r"$|q_i - x_{01}|$ [rad]", title="Tracking error")
     axes[0, 1].set(xlabel="time [s]", ylabel=r"$|q_i - x_{01}|$ [rad]",
                    title="Tracking error (log scale)")
@@ -145,14 +172,13 @@ def make_figures(tr: dict[str, np.ndarray], metrics: dict,
 
     rows, cols = _grid(n)
 
-    def per_joint(name: str, key: str, label: str, ylabel, title, reference=None) -> None:
+    def per_joint(name: str, key: str, label: str, ylabel, title, reference=None,
+                  worst=None) -> None:
         """One panel per joint of signal ``tr[key]`` for every agent (and a reference)."""
         fig, axes = subplots(rows, cols, 4.6 * cols + 2.0, 2.9 * rows)
         for j in range(n):
             ax = axes.flat[j]
-            for i in range(N):
-                ax.plot(td, tr[key][every, i, j], lw=1,
-                        label=f"agent {i + 1}{label}" if j == 0 else None, **style(i))
+            agents(ax, tr[key][every, :, j], label, worst=worst)
             if reference is not None:
                 ax.plot(td, reference[every, j], color="k", lw=1.2, ls=(0, (1, 1)),
                         label="leader $x_{01}$" if j == 0 else None)
@@ -165,7 +191,8 @@ def make_figures(tr: dict[str, np.ndarray], metrics: dict,
 
     # Fig. 4: each joint against the leader's reference, the whole run.
     per_joint("fig4_joint_tracking", "q", " $q_i$", lambda j: f"joint {j + 1} [rad]",
-              lambda j: f"joint {j + 1} and the leader's reference", tr["q_leader"])
+              lambda j: f"joint {j + 1} and the leader's reference", tr["q_leader"],
+              worst=worst_tracking)
     # Fig. 5: NN weight convergence (norm of each joint's weight vector).
     per_joint("fig5_weight_convergence", "W_norm", "",
               lambda j: rf"$\|\hat W_{{i{j + 1}}}\|$ [N m]",
@@ -176,12 +203,18 @@ def make_figures(tr: dict[str, np.ndarray], metrics: dict,
         to, Hh, Ht = orbit["t"], orbit["H_hat"], orbit["H_rnea"]
         last = to >= to[-1] - metrics["summary"]["tail_duration"]
         fig, axes = subplots(rows, cols, 4.6 * cols + 2.0, 2.9 * rows + 0.4)
+        # Many agents: the FIG6_WORST whose saved models are furthest off.
+        shown = list(range(N))
+        if banded:
+            off = np.linalg.norm(Hh[last] - Ht[last], axis=(0, 2))
+            shown = sorted(np.argsort(off)[::-1][:FIG6_WORST].tolist())
         for j in range(n):
             ax = axes.flat[j]
-            for i in range(N):
-                ax.plot(to[last], Ht[last, i, j], color=colors[i], lw=1.6, alpha=0.6,
+            for k, i in enumerate(shown):
+                color = colors[i] if not banded else colors[k]
+                ax.plot(to[last], Ht[last, i, j], color=color, lw=1.6, alpha=0.6,
                         label=f"agent {i + 1}: true H" if j == 0 else None)
-                ax.plot(to[last], Hh[last, i, j], color=colors[i], lw=1.0, ls="--",
+                ax.plot(to[last], Hh[last, i, j], color=color, lw=1.0, ls="--",
                         label=rf"agent {i + 1}: saved $\bar W^T S$" if j == 0 else None)
             if "H_air" in orbit:
                 # What the arm alone would need: the learner learned the world as well.
@@ -194,17 +227,17 @@ def make_figures(tr: dict[str, np.ndarray], metrics: dict,
         world = (metrics.get("environment") or {}).get("preset", "air")
         fig.suptitle("Learned dynamics on the leader's orbit (last two periods)"
                      + (f", {world}: the true H includes the environment"
-                        if "H_air" in orbit else ""))
+                        if "H_air" in orbit else "")
+                     + (f"; the {FIG6_WORST} of {N} agents furthest off" if banded
+                        else ""))
         fig.legend(*axes.flat[0].get_legend_handles_labels(), loc="outside right upper",
                    fontsize=8)
         figures["fig6_learned_dynamics"] = fig
 
     # Estimator errors (Theorem 1).
     fig, axes = subplots(1, 2, 13, 4.2)
-    for i in range(N):
-        axes[0, 0].semilogy(td, tr["chi_error"][every, i], lw=1, label=f"agent {i + 1}",
-                            **style(i))
-        axes[0, 1].semilogy(td, tr["A_error"][every, i], lw=1, **style(i))
+    agents(axes[0, 0], tr["chi_error"][every], "", log=True)
+    agents(axes[0, 1], tr["A_error"][every], "", log=True)
     axes[0, 0].set(xlabel="time [s]", ylabel=r"$|\hat\chi_i - \chi_0|$ [rad, rad/s]",
                    title="Estimator state error")
     axes[0, 1].set(xlabel="time [s]", ylabel=r"$\|\hat A_i - A_0\|_F$ [1/s]",
