@@ -7,6 +7,7 @@ working); :func:`write_figures` saves them as PNG.
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -18,15 +19,46 @@ if TYPE_CHECKING:
     from cdl_el.results import Evaluation
 
 
-def write_figures(folder: Path, ev: Evaluation) -> list[Path]:
-    """Write fig3..fig6 and the estimator errors into ``folder`` as PNG; returns the paths."""
+def write_figures(folder: Path, ev: Evaluation, processes: int | None = None) -> list[Path]:
+    """Write fig3..fig6 and the estimator errors into ``folder`` as PNG; returns the paths.
+
+    Rendering (Agg, about 0.2 s a figure) is most of the time: the figures are shared out
+    over ``processes`` forked processes (default: one per CPU this process may use,
+    :func:`cdl_el.simulation.shares.available_processes`), by their number of panels. A
+    figure a child failed to write is written by the parent.
+    """
+    from cdl_el.simulation.shares import available_processes
+
     folder.mkdir(parents=True, exist_ok=True)
-    paths = []
-    for name, fig in make_figures(ev.trajectory, ev.metrics, ev.orbit).items():
-        path = folder / f"{name}.png"
-        fig.savefig(path, dpi=DPI)
-        paths.append(path)
-    return paths
+    figures = make_figures(ev.trajectory, ev.metrics, ev.orbit)
+    paths = {name: folder / f"{name}.png" for name in figures}
+    workers = min(len(figures), processes or available_processes())
+    loads: list[list[str]] = [[] for _ in range(max(1, workers))]
+    for name in sorted(figures, key=lambda k: -len(figures[k].axes)):
+        min(loads, key=lambda names: sum(len(figures[k].axes) for k in names)).append(name)
+    children = []
+    if workers > 1 and hasattr(os, "fork"):
+        for names in loads[1:]:
+            pid = os.fork()
+            if pid == 0:  # pragma: no cover - runs in the child
+                code = 1
+                try:
+                    for name in names:
+                        figures[name].savefig(paths[name], dpi=DPI)
+                    code = 0
+                finally:
+                    os._exit(code)
+            children.append((pid, names))
+    else:
+        loads = [list(figures)]
+    for name in loads[0]:
+        figures[name].savefig(paths[name], dpi=DPI)
+    for pid, names in children:
+        _, status = os.waitpid(pid, 0)
+        for name in names:
+            if status != 0 or not paths[name].is_file():
+                figures[name].savefig(paths[name], dpi=DPI)
+    return list(paths.values())
 
 
 def _event_label(event: dict) -> str:
