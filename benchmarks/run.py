@@ -15,7 +15,8 @@ figures are also given as ratios against the plain reference implementation
   evaluated after the run; accuracy = worst tracking error after 50 s and learned-H error.
 * ``paper_dt2``: the same with RK4 at dt = 2e-3; accuracy = max |q - q(dt = 1e-3)|.
 * ``reference``: the reference implementation on the paper scenario (a few seconds).
-* ``agents_N``: N copies of paper robot 1 on a random spanning tree, N = 5, 20, 100, 500.
+* ``agents_N``: N copies of paper robot 1 on the default binary tree, N = 5 (the paper's
+  tree), 20, 100, 500, 1000.
 * ``dof_n``: 5 agents of 2, 3, 6 (UR5) and 7 (Panda) DOF, trajectory network.
 """
 
@@ -51,15 +52,11 @@ def _paper_raw(duration: float, dt: float = 1e-3) -> dict:
     return raw
 
 
-def _random_tree(N: int, seed: int) -> list[list[float]]:
-    rng = np.random.default_rng(seed)
-    return [[int(rng.integers(0, i)), i, 1.0] for i in range(1, N + 1)]
-
-
 def _agents_raw(N: int, duration: float) -> dict:
     raw = _paper_raw(duration)
     raw["robots"] = {"urdf": [raw["robots"]["urdf"][0]], "agents": N}
-    raw["graph"] = {"edges": _random_tree(N, seed=N)}
+    # The default topology: the binary tree parent(i) = i // 2 (the paper's tree at N = 5).
+    raw["graph"] = {"edges": [[i // 2, i, 1.0] for i in range(1, N + 1)]}
     raw["initial"] = {"q": [0.2, 0.1], "dq": [0.0, 0.0]}
     return raw
 
@@ -178,7 +175,7 @@ def cases(quick: bool, q_file: str) -> list[dict]:
         {"name": "paper_dt2", "duration": 300.0 * f, "q_file": q_file},
         {"name": "reference", "duration": 3.0 * f if not quick else 0.5},
     ]
-    for N, T in ((5, 20.0), (20, 20.0), (100, 100.0), (500, 10.0)):
+    for N, T in ((5, 20.0), (20, 20.0), (100, 100.0), (500, 10.0), (1000, 20.0)):
         out.append({"name": f"agents_{N}", "N": N, "duration": max(T * f, 1.0)})
     for dof in (2, 3, 6, 7):
         out.append({"name": f"dof_{dof}", "dof": dof, "duration": max(20.0 * f, 2.0)})

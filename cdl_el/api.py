@@ -285,7 +285,9 @@ def execute(options: RunOptions, scenario: Scenario | None = None, *,
                    progress=None if progress is None else (lambda t: progress(t, duration)),
                    should_stop=should_stop, monitor=monitor, timeline=scn.timeline(channel),
                    leakage_off_at=scn.window[0] if best else None, noise=scn.sensor_noise(),
-                   channel=channel, processes=scn.processes())
+                   channel=channel, processes=scn.processes(),
+                   # The figures' imports while the other processes finish their arms.
+                   idle=_import_plotting if options.figures else None)
     if progress is not None and res.status != "completed":
         progress(duration, duration)  # the end, for a progress bar to close
     evaluating = time.perf_counter()
@@ -300,6 +302,11 @@ def execute(options: RunOptions, scenario: Scenario | None = None, *,
     written._evaluation = ev
     written.timings = timings
     return written, ev
+
+
+def _import_plotting() -> None:
+    import matplotlib.backends.backend_agg
+    import matplotlib.figure  # noqa: F401
 
 
 def default_out(scenario: str) -> Path:

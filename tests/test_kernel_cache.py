@@ -39,36 +39,46 @@ def _run(copy: Path) -> tuple[float, bool, float, float]:
     return float(out[0]), out[1] == "True", float(out[2]), float(out[3])
 
 
-@pytest.mark.slow
-def test_edit_to_an_inlined_function_takes_effect(tmp_path):
-    """Run, edit the filtered error r of controller.py (inlined into the kernel), run again:
-    the new law is used; the second run's cache is then current (nothing left to drop)."""
-    shutil.copytree(REPO / "cdl_el", tmp_path / "cdl_el",
+@pytest.fixture(scope="module")
+def precompiled_copy(tmp_path_factory) -> tuple[Path, float, float]:
+    """A copy of the package without caches, after ``python -m cdl_el.precompile`` (what the
+    package build runs), with the sum of the last r and the compile time of its first run."""
+    copy = tmp_path_factory.mktemp("package")
+    shutil.copytree(REPO / "cdl_el", copy / "cdl_el",
                     ignore=shutil.ignore_patterns("__pycache__"))
-    before, _, compiled, simulated = _run(tmp_path)
-    # A copy without caches compiles, and that time is not simulation time.
-    assert compiled > 1.0 and simulated < 0.5 < compiled
-    source = tmp_path / "cdl_el" / "learner" / "controller.py"
+    env = {**os.environ, "PYTHONPATH": str(copy)}
+    subprocess.run([sys.executable, "-m", "cdl_el.precompile"], env=env, check=True,
+                   cwd=copy, capture_output=True)
+    r_sum, _, compiled, _ = _run(copy)
+    return copy, r_sum, compiled
+
+
+# Both tests share one precompiled copy (one compilation, not three): same worker.
+@pytest.mark.slow
+@pytest.mark.xdist_group("kernel_cache")
+def test_precompile_fills_the_cache_for_the_first_run(precompiled_copy):
+    """A copy of the package without caches, then ``python -m cdl_el.precompile``: the
+    first run loads the kernels (compile time under a second)."""
+    _, _, compiled = precompiled_copy
+    assert compiled < 1.0
+
+
+@pytest.mark.slow
+@pytest.mark.xdist_group("kernel_cache")
+def test_edit_to_an_inlined_function_takes_effect(precompiled_copy):
+    """Edit the filtered error r of controller.py (inlined into the kernel), run again: the
+    new law is used, its compilation is timed apart from the simulation, and the run after
+    it finds its cache current (nothing left to drop) and loads in well under a second."""
+    copy, before, _ = precompiled_copy
+    source = copy / "cdl_el" / "learner" / "controller.py"
     text = source.read_text()
     law = "r[i, j] = dq[i, j] - (v - lam * e[i, j])"
     assert law in text
     source.write_text(text.replace(law, "r[i, j] = 2.0 * (dq[i, j] - (v - lam * e[i, j]))"))
-    after, dropped_again, _, _ = _run(tmp_path)
+    after, dropped_again, compiled, simulated = _run(copy)
     assert after != before
     assert not dropped_again
-    # Unchanged sources load from the cache in well under a second.
-    _, _, loaded, _ = _run(tmp_path)
+    # The edited kernels compile, and that time is not simulation time.
+    assert compiled > 1.0 and simulated < 0.5 < compiled
+    _, _, loaded, _ = _run(copy)
     assert loaded < 1.0
-
-
-@pytest.mark.slow
-def test_precompile_fills_the_cache_for_the_first_run(tmp_path):
-    """A copy of the package without caches, then ``python -m cdl_el.precompile`` (what the
-    package build runs): the first run loads the kernels (compile time under a second)."""
-    shutil.copytree(REPO / "cdl_el", tmp_path / "cdl_el",
-                    ignore=shutil.ignore_patterns("__pycache__"))
-    env = {**os.environ, "PYTHONPATH": str(tmp_path)}
-    subprocess.run([sys.executable, "-m", "cdl_el.precompile"], env=env, check=True,
-                   cwd=tmp_path, capture_output=True)
-    _, _, compiled, _ = _run(tmp_path)
-    assert compiled < 1.0

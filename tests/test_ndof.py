@@ -20,7 +20,8 @@ from cdl_el.app.cli import main
 from cdl_el.world.planar_arm import planar_chain_urdf
 
 # 200 s UR5 and Panda runs: the full suite, not the quick tier.
-pytestmark = pytest.mark.slow
+# One worker computes the module's shared runs (pytest -n: fixtures are per worker).
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("ndof_runs")]
 
 
 REPO = Path(__file__).resolve().parents[1]

@@ -16,7 +16,8 @@ from conftest import load_run, run_cli, saved_model_torque
 from cdl_el.config import tomllib
 
 # Full 300 s paper runs: the full suite, not the quick tier.
-pytestmark = pytest.mark.slow
+# One worker computes the module's shared runs (pytest -n: fixtures are per worker).
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("paper_runs")]
 
 
 def tail_rms(run: dict) -> np.ndarray:

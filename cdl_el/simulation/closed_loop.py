@@ -152,6 +152,7 @@ class ClosedLoop:
         noise: SensorNoise | None = None,
         channel: Channel | None = None,
         processes: int = 1,
+        idle: Callable[[], None] | None = None,
     ) -> SimulationResult:
         """Integrate for ``duration`` seconds; see :class:`SimulationResult`.
 
@@ -182,13 +183,15 @@ class ClosedLoop:
                 integrates all of layer 1 and its own share of layer 2 and the plant, and
                 the processes never exchange anything until the end. Not with a
                 ``monitor``, which needs every arm at every record.
+            idle: With several processes, called once the caller's process has integrated
+                its share, while the others finish theirs (e.g. imports the next step needs).
         """
         args = (duration, dt, record_every, window, divergence_bound, progress, should_stop,
                 monitor, timeline, leakage_off_at, noise, channel)
         if processes > 1 and self.N > 1 and monitor is None:
             from cdl_el.simulation import shares
 
-            return shares.run_in_shares(self, args, min(processes, self.N))
+            return shares.run_in_shares(self, args, min(processes, self.N), idle)
         return self.integrate(*args)
 
     def integrate(

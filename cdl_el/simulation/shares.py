@@ -23,6 +23,7 @@ import pickle
 import signal
 import time
 import traceback
+from collections.abc import Callable
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -57,9 +58,11 @@ def split(N: int, parts: int) -> list[tuple[int, int]]:
     return [(bounds[k], bounds[k + 1]) for k in range(parts)]
 
 
-def run_in_shares(loop: ClosedLoop, args: tuple, processes: int) -> SimulationResult:
+def run_in_shares(loop: ClosedLoop, args: tuple, processes: int,
+                  idle: Callable[[], None] | None = None) -> SimulationResult:
     """:meth:`ClosedLoop.run` (``args``: its arguments up to ``channel``) with the agents
-    split over ``processes`` processes."""
+    split over ``processes`` processes; ``idle`` runs in this process once its own share is
+    done."""
     shares = split(loop.N, processes)
     should_stop = args[6]
     # One page shared with the children: [flag, record count at which to stop].
@@ -91,8 +94,10 @@ def run_in_shares(loop: ClosedLoop, args: tuple, processes: int) -> SimulationRe
         started = time.perf_counter()
         own = loop.integrate(*args[:6], parent_should_stop, *args[7:], share=shares[0])
         if own.status == "diverged":
-            _flag_stop(flag, _DIVERGED, len(own.t))
+            _flag_stop(flag, _DIVERGED, len(own.t) + 1)
         parts = [(shares[0], _share_of(own, shares[0]))]
+        if idle is not None and own.status == "completed":
+            idle()
         for pid, read, share in children:
             with os.fdopen(read, "rb") as pipe:
                 data = pipe.read()
@@ -118,7 +123,9 @@ def run_in_shares(loop: ClosedLoop, args: tuple, processes: int) -> SimulationRe
 
 def _flag_stop(flag: np.ndarray, why: int, records: int) -> None:
     """Ask every process to stop once it holds ``records`` records (the earliest ask
-    wins; a divergence outranks a stop)."""
+    wins; a divergence outranks a stop). A process that diverged holding k records found
+    the state bad at record k + 1's step: the others stop at that step, holding k + 1, as
+    one process stops there; the run keeps k."""
     if flag[0] == _RUNNING or records < flag[1]:
         flag[1] = records
     flag[0] = max(flag[0], why)
@@ -146,7 +153,7 @@ def _child(loop: ClosedLoop, args: tuple, share: tuple[int, int], flag: np.ndarr
 
         res = loop.integrate(*args[:5], None, should_stop, None, *args[8:], share=share)
         if res.status == "diverged":
-            _flag_stop(flag, _DIVERGED, len(res.t))
+            _flag_stop(flag, _DIVERGED, len(res.t) + 1)
         payload = pickle.dumps(_share_of(res, share), protocol=pickle.HIGHEST_PROTOCOL)
     except BaseException:
         payload = pickle.dumps({"error": traceback.format_exc()})
