@@ -1,6 +1,6 @@
 """Benchmark suite: wall time, us per RK4 step, peak memory and an accuracy check per case.
 
-    python benchmarks/run.py                 # everything (about 3 minutes on 2 cores)
+    python benchmarks/run.py                 # everything (about 5 minutes on 2 cores)
     python benchmarks/run.py --quick         # shorter runs, for a smoke test
     python benchmarks/run.py --json out.json
     python benchmarks/run.py --sweep         # a study on Dask against the same runs in a row

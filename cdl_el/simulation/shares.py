@@ -41,7 +41,9 @@ _RUNNING, _STOPPED, _DIVERGED = 0, 1, 2
 def available_processes() -> int:
     """The processes a run may use: the CPUs this process may run on, or the
     ``CDL_EL_PROCESSES`` environment variable (a study's workers set it to 1: they already
-    take one core each)."""
+    take one core each); 1 where processes cannot be forked."""
+    if not hasattr(os, "fork"):  # pragma: no cover - Windows: one process
+        return 1
     env = os.environ.get("CDL_EL_PROCESSES", "").strip()
     if env.isdigit() and int(env) >= 1:
         return int(env)
