@@ -132,7 +132,8 @@ class Scenario:
         CPU this process may use, :func:`cdl_el.simulation.shares.available_processes`), at
         most one per agent. The numbers do not depend on it."""
         wanted = self.config["simulation"]["processes"]
-        return min(self.N, available_processes() if wanted == AUTO else int(wanted))
+        available = available_processes()
+        return min(self.N, available if wanted == AUTO else min(int(wanted), available))
 
     def closed_loop(self, W0: list[np.ndarray] | np.ndarray | None = None, adapt: bool = True,
                     centers0: list[np.ndarray] | None = None) -> ClosedLoop:

@@ -96,18 +96,61 @@ def test_a_divergence_in_another_process_stops_the_run_where_one_process_would()
     assert np.array_equal(two.q, one.q)
 
 
-@pytest.mark.parametrize("processes", [1, 2])
-def test_a_stop_keeps_the_same_records(processes):
-    """should_stop answering True at the 101st record: the run is "interrupted" there, with
-    the same records whether its arms are in one process or two."""
+@pytest.mark.parametrize("slow_caller", [False, True])
+def test_a_stop_leaves_records_and_weights_of_one_process_stopped_there(slow_caller):
+    """should_stop answering True from its 101st call on, in 2 processes: the run is
+    "interrupted" with every record and every agent's final and averaged weights equal to
+    those of one process stopped at the same record, also when the caller's process is slowed
+    down (the other process is then ahead when the stop comes: the stop takes effect at the
+    record it reaches next, and the caller's process catches up)."""
+    import time
+
     calls = [0]
 
     def stop() -> bool:
         calls[0] += 1
+        if slow_caller and calls[0] <= 100:
+            time.sleep(0.0005)  # the other process gets hundreds of records ahead
         return calls[0] > 100
 
-    scn = _paper(5.0)
-    res = _run(scn, processes, should_stop=stop)
-    reference = _run(scn, 1, should_stop=lambda: False)
-    assert res.status == "interrupted" and len(res.t) == 101
-    assert np.array_equal(res.q, reference.q[:101])
+    scn = _paper(30.0, learning={"window": [0.5, 30.0]})
+    res = _run(scn, 2, should_stop=stop)
+    kept = len(res.t)
+    assert res.status == "interrupted" and kept >= 101
+    one = [0]
+
+    def stop_at_the_same_record() -> bool:
+        one[0] += 1
+        return one[0] >= kept
+
+    reference = _run(scn, 1, should_stop=stop_at_the_same_record)
+    assert reference.status == "interrupted" and len(reference.t) == kept
+    assert _largest_difference(res, reference) == 0.0
+    assert res.window_samples == reference.window_samples > 0
+
+
+def test_a_trajectory_network_with_the_best_consolidation_in_two_processes():
+    """Three UR5 arms (trajectory network, centres allocated along each path, "best"
+    consolidation switching the leakage off mid-run), 3 s in 2 processes: the records and
+    weights equal one process's to round-off (<= 1e-10), and so do the allocated centres."""
+    import cdl_el.api as api
+
+    scn = api.prepare(api.RunOptions(robot="ur5", agents=3, duration=3.0,
+                                     overrides=(("learning.window", [1.0, 3.0]),)))
+    assert scn.network.kind == "trajectory"
+    assert scn.config["learning"]["consolidation"] == "best"
+    sim = scn.config["simulation"]
+
+    def run(processes: int):
+        return scn.closed_loop().run(sim["duration"], sim["dt"], scn.record_every,
+                                     scn.window, sim["divergence_bound"],
+                                     timeline=scn.timeline(), leakage_off_at=scn.window[0],
+                                     processes=processes)
+
+    one, two = run(1), run(2)
+    # Round-off only: the arm alone in its process is rounded differently by Pinocchio.
+    assert _largest_difference(one, two) <= 1e-10
+    assert np.array_equal(one.extra["active"], two.extra["active"])
+    for a, b in zip(one.extra["centers"], two.extra["centers"], strict=True):
+        assert a.shape == b.shape and np.abs(a - b).max() <= 1e-10
+    assert min(one.extra["active"]) > 10  # centres were allocated

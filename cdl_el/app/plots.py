@@ -51,10 +51,12 @@ def write_figures(folder: Path, ev: Evaluation, processes: int | None = None) ->
             children.append((pid, names))
     else:
         loads = [list(figures)]
-    for name in loads[0]:
-        figures[name].savefig(paths[name], dpi=DPI)
-    for pid, names in children:
-        _, status = os.waitpid(pid, 0)
+    try:
+        for name in loads[0]:
+            figures[name].savefig(paths[name], dpi=DPI)
+    finally:
+        statuses = [(os.waitpid(pid, 0)[1], names) for pid, names in children]
+    for status, names in statuses:
         for name in names:
             if status != 0 or not paths[name].is_file():
                 figures[name].savefig(paths[name], dpi=DPI)

@@ -48,8 +48,10 @@ LEADER_ROWS = 2 * LEADER_BLOCK + 1
 #   noise      the sensors' error of this step [n_q (N n) | n_dq (N n)] (zero without noise)
 #   meas       what the controller measures at this stage: [q | q'] of xs plus noise
 #   S, S_full  features per stage (4, N, SP): a lattice's factors (SP = m nodes) or S itself
-#              (SP = P); S_full: a lattice's full features per stage (4, N, P), kept for
-#              the step's weight update
+#              (SP = P); S_full: a lattice's full features per stage, kept for the step's
+#              weight update: of every agent (4, N, P) up to FULL_FEATURES_BYTES, else one
+#              agent's (4, P), stages 0-2 then rebuilt from its factors (1000 agents of a
+#              5^6 lattice would need 500 MB)
 #   G          -Gamma_j r per stage (4, N, n); rk: rk4_weight_coefficients per joint (n, 4, 6)
 #   tau, e, r, y, dxhat, d2xhat   per-agent signals of the last stage; z: per-agent scratch
 #   par        float scalars (P_*); K (n,), A0 (m, m), chi (leader states, rows of m)
@@ -96,6 +98,9 @@ I_HEAD = I_IOFF + len(_INT_FIELDS) + 1
 # Float scalars of the "par" field.
 (P_H, P_BETA1, P_BETA2, P_LAM, P_CUTOFF2, P_WIN_LO, P_WIN_HI, P_BOUND, P_SPACING2) = range(9)
 N_PAR = 9
+#: Largest S_full that keeps every agent's full lattice features [bytes] (about 2 us per
+#: paper step saved; beyond, one agent's scratch and the factors rebuilt).
+FULL_FEATURES_BYTES = 16 * 2**20
 #: Codes returned by a stage-0 call.
 STEPPED, RECORDED, DIVERGED = 0, 1, 2
 
@@ -140,6 +145,12 @@ def _f(fw, iw, field):
 def _i(iw, field):
     o = iw[I_IOFF + field]
     return carray(_address_to_int_pointer(iw.ctypes.data + 8 * o), (iw[I_IOFF + field + 1] - o,))
+
+
+@njit(cache=True, inline="always")
+def _keeps_all_features(iw):
+    """Whether S_full holds every agent's features (4, N, P) or one agent's (4, P)."""
+    return iw[I_FOFF + F_SFULL + 1] - iw[I_FOFF + F_SFULL] == 4 * iw[I_N] * iw[I_P]
 
 
 @njit(cache=True)
@@ -273,7 +284,8 @@ def _agent(fw, iw, stage, step, kout, i):
         oS = iw[I_FOFF + F_S]
         g = _at(fw, oS + (stage * N + i) * SP, (m, nodes))
         lattice_factors(z, grid, inv_eta2, g)
-        S = _at(fw, iw[I_FOFF + F_SFULL] + (stage * N + i) * P, (P,))
+        S = _at(fw, iw[I_FOFF + F_SFULL] + (stage * N + i if _keeps_all_features(iw)
+                                             else stage) * P, (P,))
         lattice_product(g, S)
         if adapt:
             for t in range(stage):
@@ -312,13 +324,24 @@ def _advance_agent_weights(fw, iw, i):
     N, n, P = iw[I_N], iw[I_n], iw[I_P]
     oW = state_offsets(N, n)[3]
     W = _at(fw, iw[I_FOFF + F_X] + oW + i * n * P, (n, P))
-    # The stages' full features: a lattice's kept in S_full, a trajectory network's in S.
-    lattice = iw[I_KIND] == 0
-    S_all = _at(fw, iw[I_FOFF + (F_SFULL if lattice else F_S)], (4, N, P))
     G_all = _at(fw, iw[I_FOFF + F_G], (4, N, n))
     rk = _at(fw, iw[I_FOFF + F_RK], (n, 4, 6))
     Pi = _i(iw, J_ACT)[i]
-    s0, s1, s2, s3 = S_all[0, i], S_all[1, i], S_all[2, i], S_all[3, i]
+    if iw[I_KIND] == 0 and _keeps_all_features(iw):
+        S_all = _at(fw, iw[I_FOFF + F_SFULL], (4, N, P))
+        s0, s1, s2, s3 = S_all[0, i], S_all[1, i], S_all[2, i], S_all[3, i]
+    elif iw[I_KIND] == 0:
+        # One agent's scratch: stage 3's features are still there; stages 0-2's are
+        # rebuilt from the agent's stored factors.
+        full = _at(fw, iw[I_FOFF + F_SFULL], (4, P))
+        m, nodes, SP = 2 * n, iw[I_NODES], iw[I_SP]
+        oS = iw[I_FOFF + F_S]
+        for t in range(3):
+            lattice_product(_at(fw, oS + (t * N + i) * SP, (m, nodes)), full[t])
+        s0, s1, s2, s3 = full[0], full[1], full[2], full[3]
+    else:
+        S_all = _at(fw, iw[I_FOFF + F_S], (4, N, P))
+        s0, s1, s2, s3 = S_all[0, i], S_all[1, i], S_all[2, i], S_all[3, i]
     for j in range(n):
         a = rk[j, 0, 5]
         g0 = rk[j, 1, 5] * G_all[0, i, j]
@@ -647,10 +670,11 @@ def workspace_sizes(N: int, n: int, P: int, *, lattice: bool, grid_size: int, pm
     oW = int(state_offsets(N, n)[3])
     SP = grid_size if lattice else P  # stored features: a lattice's factors, or S itself
     rec = n_rec * N * n
+    full_features = (4 * N * P if 32 * N * P <= FULL_FEATURES_BYTES else 4 * P) if lattice else 0
     sizes = {
         "x": oW + N * n * P, "k0": oW, "k1": oW, "k2": oW, "k3": oW, "xs": oW,
         "noise": 2 * N * n, "meas": 2 * N * n,
-        "tau": N * n, "S": 4 * N * SP, "S_full": 4 * N * P if lattice else 0, "G": 4 * N * n,
+        "tau": N * n, "S": 4 * N * SP, "S_full": full_features, "G": 4 * N * n,
         "rk": n * 24, "e": N * n, "r": N * n, "y": N * n, "dxhat": N * m,
         "d2xhat": N * m, "z": N * (m + 4), "par": N_PAR, "K": n, "Gam": n, "A0": m * m,
         "chi": leader_rows * m, "grid": grid_size if lattice else m,

@@ -9,18 +9,23 @@ order: each agent's numbers are the ones one process computes, bit for bit
 child sends its share's records and weights to the parent through a pipe.
 
 The parent integrates the first share itself, reports progress and polls ``should_stop``.
-A stop, or a divergence in any process, is flagged in a shared page; the others stop at
-their next record, and the run is cut to the records every process has. Children are
-forked (the scenario, the compiled kernels and the loaded models come along), ignore
-SIGINT (the parent decides) and stop when the parent goes away.
+A stop, a divergence or a failure in any process goes through a shared page
+(:class:`_Coordination`): every process then stops at the same record, so the result (records
+and weights alike) is the one of one process stopped there. Children are forked (the scenario,
+the compiled kernels and the loaded models come along), ignore SIGINT and SIGTERM (the parent
+decides) and stop when the parent goes away; where processes cannot be forked (Windows) or
+forking is unsafe (macOS), a run stays in one process.
 """
 
 from __future__ import annotations
 
+import contextlib
 import mmap
+import multiprocessing
 import os
 import pickle
 import signal
+import sys
 import time
 import traceback
 from collections.abc import Callable
@@ -33,17 +38,13 @@ from cdl_el.learner import kernels as kn
 if TYPE_CHECKING:
     from cdl_el.simulation.closed_loop import ClosedLoop, SimulationResult
 
-#: Flag values in the shared page: nothing yet, a stop asked by the parent's caller, a
-#: divergence somewhere.
-_RUNNING, _STOPPED, _DIVERGED = 0, 1, 2
-
-
 def available_processes() -> int:
     """The processes a run may use: the CPUs this process may run on, or the
     ``CDL_EL_PROCESSES`` environment variable (a study's workers set it to 1: they already
-    take one core each); 1 where processes cannot be forked."""
-    if not hasattr(os, "fork"):  # pragma: no cover - Windows: one process
-        return 1
+    take one core each): an upper bound, also on an explicit ``simulation.processes``;
+    1 where processes cannot be forked safely."""
+    if not hasattr(os, "fork") or sys.platform == "darwin":  # pragma: no cover
+        return 1  # Windows cannot fork; macOS's system libraries are not fork-safe
     env = os.environ.get("CDL_EL_PROCESSES", "").strip()
     if env.isdigit() and int(env) >= 1:
         return int(env)
@@ -60,104 +61,137 @@ def split(N: int, parts: int) -> list[tuple[int, int]]:
     return [(bounds[k], bounds[k + 1]) for k in range(parts)]
 
 
+class _Coordination:
+    """The page the processes share: a flag, the record count at which every process stops,
+    and each process's record count, under one lock (made before the fork).
+
+    Every process, at each record, counts it and checks the stop, atomically. A stop asked
+    at any time makes every process stop at the same record: the next one the furthest
+    process reaches (so that one has not passed it yet), and no process runs past it. A
+    divergence (found at a record's step, that record not written) stops the others at that
+    step too, unless one had already passed it.
+    """
+
+    RUNNING, STOPPED, DIVERGED, FAILED = 0, 1, 2, 3
+
+    def __init__(self, processes: int) -> None:
+        self._page = mmap.mmap(-1, mmap.PAGESIZE)
+        self._cells = np.frombuffer(self._page, dtype=np.int64, count=2 + processes)
+        self._cells[:] = 0
+        self._lock = multiprocessing.get_context("fork").Lock()
+
+    def record(self, me: int, stop_here: bool = False) -> bool:
+        """Process ``me`` wrote a record: whether it stops now. ``stop_here``: it asks for
+        the stop (its caller's should_stop)."""
+        with self._lock:
+            counts = self._cells[2:]
+            counts[me] += 1
+            if stop_here and self._cells[0] == self.RUNNING:
+                others = [int(c) + 1 for k, c in enumerate(counts) if k != me]
+                self._cells[1] = max([int(counts[me]), *others])
+                self._cells[0] = self.STOPPED
+            return bool(self._cells[0] != self.RUNNING and counts[me] >= self._cells[1])
+
+    def stop(self, why: int, me: int, at: int) -> None:
+        """Process ``me`` cannot go on (it diverged at record ``at``'s step, or failed):
+        the others stop at that record, or at their next one if they passed it."""
+        with self._lock:
+            counts = self._cells[2:]
+            target = 0 if why == self.FAILED else max(
+                [at, *(int(c) + 1 for k, c in enumerate(counts) if k != me)])
+            if self._cells[0] == self.RUNNING or target < self._cells[1]:
+                self._cells[1] = target
+            self._cells[0] = max(int(self._cells[0]), why)
+
+
 def run_in_shares(loop: ClosedLoop, args: tuple, processes: int,
                   idle: Callable[[], None] | None = None) -> SimulationResult:
     """:meth:`ClosedLoop.run` (``args``: its arguments up to ``channel``) with the agents
     split over ``processes`` processes; ``idle`` runs in this process once its own share is
-    done."""
+    done (a stop asked after that lets the others finish)."""
     shares = split(loop.N, processes)
     should_stop = args[6]
-    # One page shared with the children: [flag, record count at which to stop].
-    page = mmap.mmap(-1, mmap.PAGESIZE)
-    flag = np.frombuffer(page, dtype=np.int64, count=2)
-    flag[:] = 0
+    page = _Coordination(len(shares))
     kn.compile_stage_kernel()  # once, before the fork: the children inherit it
     parent = os.getpid()
     children: list[tuple[int, int, tuple[int, int]]] = []
     try:
-        for share in shares[1:]:
-            read, write = os.pipe()
-            pid = os.fork()
-            if pid == 0:  # pragma: no cover - runs in the child (its coverage is not kept)
-                os.close(read)
-                _child(loop, args, share, flag, parent, write)
-            os.close(write)
-            children.append((pid, read, share))
-
-        records = [0]
+        # SIGINT (a terminal's Ctrl-C goes to the whole group) and SIGTERM are the parent's
+        # to act on: blocked across the fork, ignored by the children.
+        blocked = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+        try:
+            for me, share in enumerate(shares[1:], start=1):
+                read, write = os.pipe()
+                try:
+                    pid = os.fork()
+                except OSError:
+                    os.close(read)
+                    os.close(write)
+                    raise
+                if pid == 0:  # pragma: no cover - runs in the child (coverage not kept)
+                    os.close(read)
+                    _child(loop, args, share, me, page, parent, write, blocked)
+                os.close(write)
+                children.append((pid, read, share))
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
 
         def parent_should_stop() -> bool:
-            records[0] += 1
-            if should_stop is not None and should_stop():
-                _flag_stop(flag, _STOPPED, records[0])
-                return True
-            return _told_to_stop(flag, records[0])
+            return page.record(0, should_stop is not None and should_stop())
 
         started = time.perf_counter()
         own = loop.integrate(*args[:6], parent_should_stop, *args[7:], share=shares[0])
         if own.status == "diverged":
-            _flag_stop(flag, _DIVERGED, len(own.t) + 1)
+            page.stop(page.DIVERGED, 0, len(own.t) + 1)
         parts = [(shares[0], _share_of(own, shares[0]))]
         if idle is not None and own.status == "completed":
             idle()
-        for pid, read, share in children:
+        while children:
+            pid, read, share = children[0]
             with os.fdopen(read, "rb") as pipe:
                 data = pipe.read()
-            os.waitpid(pid, 0)
-            result = pickle.loads(data) if data else {
-                "error": "the process integrating agents "
-                         f"{share[0] + 1}-{share[1]} ended without a result"}
+            _, status = os.waitpid(pid, 0)
+            children.pop(0)
+            try:
+                result = pickle.loads(data)
+            except Exception:  # a truncated result: the child was killed
+                result = {"error": f"the process integrating agents {share[0] + 1}-"
+                                   f"{share[1]} ended without a result (wait status "
+                                   f"{status}: killed, e.g. out of memory?)"}
             if "error" in result:
                 raise RuntimeError(result["error"])
             parts.append((share, result))
-        children = []
         wall = time.perf_counter() - started
     finally:
         for pid, read, _ in children:  # the parent failed: the children must not outlive it
-            try:
+            with contextlib.suppress(OSError):
                 os.kill(pid, signal.SIGKILL)
+            with contextlib.suppress(OSError):
                 os.waitpid(pid, 0)
+            with contextlib.suppress(OSError):
                 os.close(read)
-            except OSError:
-                pass
     return _assemble(own, parts, wall)
 
 
-def _flag_stop(flag: np.ndarray, why: int, records: int) -> None:
-    """Ask every process to stop once it holds ``records`` records (the earliest ask
-    wins; a divergence outranks a stop). A process that diverged holding k records found
-    the state bad at record k + 1's step: the others stop at that step, holding k + 1, as
-    one process stops there; the run keeps k."""
-    if flag[0] == _RUNNING or records < flag[1]:
-        flag[1] = records
-    flag[0] = max(flag[0], why)
-
-
-def _told_to_stop(flag: np.ndarray, records: int) -> bool:
-    """Whether a process that holds ``records`` records should stop now: the others
-    stop at the same record, so the run keeps every record up to there, as one process
-    would."""
-    return flag[0] != _RUNNING and records >= flag[1]
-
-
-def _child(loop: ClosedLoop, args: tuple, share: tuple[int, int], flag: np.ndarray,
-           parent: int, write: int) -> None:  # pragma: no cover - runs in the child
+def _child(loop: ClosedLoop, args: tuple, share: tuple[int, int], me: int,
+           page: _Coordination, parent: int, write: int,
+           blocked: set) -> None:  # pragma: no cover - runs in the child
     """Integrate ``share``, send its part through ``write``, and exit (never returns)."""
     code = 0
     try:
         signal.signal(signal.SIGINT, signal.SIG_IGN)
-
-        records = [0]
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
 
         def should_stop() -> bool:
-            records[0] += 1
-            return _told_to_stop(flag, records[0]) or os.getppid() != parent
+            return page.record(me) or os.getppid() != parent
 
         res = loop.integrate(*args[:5], None, should_stop, None, *args[8:], share=share)
         if res.status == "diverged":
-            _flag_stop(flag, _DIVERGED, len(res.t) + 1)
+            page.stop(page.DIVERGED, me, len(res.t) + 1)
         payload = pickle.dumps(_share_of(res, share), protocol=pickle.HIGHEST_PROTOCOL)
     except BaseException:
+        page.stop(page.FAILED, me, 0)
         payload = pickle.dumps({"error": traceback.format_exc()})
         code = 1
     try:
@@ -185,7 +219,8 @@ def _share_of(res: SimulationResult, share: tuple[int, int]) -> dict:
 def _assemble(own: SimulationResult, parts: list, wall: float) -> SimulationResult:
     """One result from the shares' parts, cut to the records every process has."""
     keep = min(p["records_kept"] for _, p in parts)
-    diverged = [p for _, p in parts if p["status"] == "diverged"]
+    # A divergence is the run's only where the kept records end (not after a stop).
+    diverged = [p for _, p in parts if p["status"] == "diverged" and p["records_kept"] == keep]
     if diverged:  # the earliest divergence is the run's
         first = min(diverged, key=lambda p: p["steps"])
         status, message = "diverged", first["message"]
