@@ -112,7 +112,11 @@ def run_in_shares(loop: ClosedLoop, args: tuple, processes: int,
     shares = split(loop.N, processes)
     should_stop = args[6]
     page = _Coordination(len(shares))
-    kn.compile_stage_kernel()  # once, before the fork: the children inherit it
+    # Compile (or load) the kernels and the plant's compiled parts once, before the fork:
+    # the children inherit them instead of each compiling its own.
+    kn.compile_stage_kernel()
+    size = loop.N * loop.n
+    loop.plant.bind(np.zeros(size), np.zeros(size), np.zeros(size))()
     parent = os.getpid()
     children: list[tuple[int, int, tuple[int, int]]] = []
     try:
