@@ -1,5 +1,5 @@
 """``python -m cdl_el`` runs the command line (same as ``cdl-el``)."""
 
-from cdl_el.app.cli import main
+from cdl_el.app.cli import entry
 
-raise SystemExit(main())
+entry()

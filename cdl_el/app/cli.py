@@ -9,6 +9,7 @@ one); ``--debug`` shows the traceback.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import shutil
@@ -460,8 +461,25 @@ def robots_command(argv: list[str]) -> int:
     return EXIT_OK
 
 
+def entry() -> None:
+    """The ``cdl-el`` console script (and ``python -m cdl_el``): :func:`main`, then exit.
+
+    After a run (the default verb), the process ends without the interpreter's teardown,
+    once its output is flushed: everything is written and closed by then, and freeing a
+    run's arrays, models and libraries one by one takes about 0.3 s that nobody waits for.
+    The other verbs (servers, clusters) exit as usual.
+    """
+    code = main()
+    if sys.argv[1:2] and sys.argv[1] in VERBS and sys.argv[1] != "run":
+        raise SystemExit(code)
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(OSError, ValueError):  # a closed pipe (cdl-el | head)
+            stream.flush()
+    os._exit(code)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the ``cdl-el`` console script; returns the exit code."""
+    """The command line; returns the exit code (:func:`entry` is the console script)."""
     global _STARTED
     _STARTED = time.perf_counter()
     argv = list(sys.argv[1:] if argv is None else argv)
