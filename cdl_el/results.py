@@ -214,7 +214,7 @@ def evaluate(scn: Scenario, res: SimulationResult, mode: str) -> Evaluation:
         qo, dqo, ddqo = leader.reference(chi_o)
         # The saved model against the plant as it was at the end of its learning window.
         scn.world_at(float(t_orbit[-1]) if len(t_orbit) else 0.0)
-        H_rnea = np.stack([plant.inverse_dynamics(i, qo, dqo, ddqo) for i in range(scn.N)], 1)
+        H_rnea = plant.inverse_dynamics_all(qo, dqo, ddqo)
         H_air = None
         if _has_environment_term(scn):
             # The same arms in air: what the learner would have learned had it modelled

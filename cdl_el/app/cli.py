@@ -467,10 +467,13 @@ def entry() -> None:
     After a run (the default verb), the process ends without the interpreter's teardown,
     once its output is flushed: everything is written and closed by then, and freeing a
     run's arrays, models and libraries one by one takes about 0.3 s that nobody waits for.
-    The other verbs (servers, clusters) exit as usual.
+    The other verbs (servers, clusters), and runs under a profiler or a coverage tracer, exit
+    as usual.
     """
     code = main()
-    if sys.argv[1:2] and sys.argv[1] in VERBS and sys.argv[1] != "run":
+    other_verb = bool(sys.argv[1:2]) and sys.argv[1] in VERBS and sys.argv[1] != "run"
+    # A profiler or coverage tracer writes its data at the interpreter's exit: keep it.
+    if other_verb or sys.getprofile() is not None or sys.gettrace() is not None:
         raise SystemExit(code)
     for stream in (sys.stdout, sys.stderr):
         with contextlib.suppress(OSError, ValueError):  # a closed pipe (cdl-el | head)

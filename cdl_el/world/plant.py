@@ -304,6 +304,29 @@ class Plant:
         env = self.environment_torque(q, dq)
         return out if env is None else out - env
 
+    def inverse_dynamics_all(self, q: NDArray, dq: NDArray, ddq: NDArray) -> NDArray:
+        """RNEA tau = M q'' + C q' + g - tau_env of every agent at the same samples (T, n)
+        (e.g. the leader's orbit), (T, N, n): one Pinocchio call per merged group and
+        sample, instead of one per agent and sample (:meth:`inverse_dynamics`)."""
+        q, dq, ddq = (np.atleast_2d(np.asarray(a, dtype=float)) for a in (q, dq, ddq))
+        T, n = q.shape
+        out = np.empty((T, self.N, n))
+        for lo, hi, m, d, neutral in self.groups:
+            a, b = lo // n, hi // n
+            k = b - a
+            continuous = m.nq != m.nv
+            for t in range(T):
+                qg = np.tile(q[t], k)
+                if continuous:
+                    qg = pin.integrate(m, neutral, qg)
+                out[t, a:b] = pin.rnea(m, d, qg, np.tile(dq[t], k),
+                                       np.tile(ddq[t], k)).reshape(k, n)
+        if self.forces is not None:
+            shape = (T, self.N, n)
+            out -= self.forces(np.broadcast_to(q[:, None, :], shape).copy(),
+                               np.broadcast_to(dq[:, None, :], shape).copy())
+        return out
+
     def inverse_dynamics(self, agent: int, q: NDArray, dq: NDArray, ddq: NDArray,
                          environment: bool = True) -> NDArray:
         """RNEA tau = M q'' + C q' + g - tau_env for samples (T, n) of one agent (0-based).
