@@ -117,6 +117,8 @@ def test_a_stop_leaves_records_and_weights_of_one_process_stopped_there(slow_cal
     res = _run(scn, 2, should_stop=stop)
     kept = len(res.t)
     assert res.status == "interrupted" and kept >= 101
+    if slow_caller:  # the other process was ahead: the stop waited for it
+        assert kept > 101
     one = [0]
 
     def stop_at_the_same_record() -> bool:
@@ -154,3 +156,28 @@ def test_a_trajectory_network_with_the_best_consolidation_in_two_processes():
     for a, b in zip(one.extra["centers"], two.extra["centers"], strict=True):
         assert a.shape == b.shape and np.abs(a - b).max() <= 1e-10
     assert min(one.extra["active"]) > 10  # centres were allocated
+
+
+def test_a_failing_process_stops_the_others_and_its_error_surfaces():
+    """A process that fails 1 s into a 30 s run (a timeline action raising in the child
+    only): the parent stops within a few records instead of running to the end, and raises
+    with the child's traceback."""
+    import os
+
+    parent = os.getpid()
+
+    def fail_in_the_child() -> None:
+        if os.getpid() != parent:
+            raise ZeroDivisionError("boom in a child")
+
+    calls = [0]
+
+    def count() -> bool:
+        calls[0] += 1
+        return False
+
+    scn = _paper(30.0)
+    with pytest.raises(RuntimeError, match="boom in a child"):
+        scn.closed_loop().run(30.0, 1e-3, 10, None, 1e3, should_stop=count,
+                              timeline=[(1000, fail_in_the_child)], processes=2)
+    assert calls[0] < 1500  # of 3001 records

@@ -207,7 +207,11 @@ def _live_view(scn):
     from cdl_el.app.playback import MeshcatServer, SceneBuilder, live_recording
 
     server = MeshcatServer()
-    scene = SceneBuilder(server.visualizer(), live_recording(scn.robots, scn.q0))
+    try:
+        scene = SceneBuilder(server.visualizer(), live_recording(scn.robots, scn.q0))
+    except BaseException:
+        server.close()  # not left to atexit: a run's process ends without it (entry())
+        raise
     print(f"meshcat: {server.web_url}", flush=True)
     last = [-1.0]
 

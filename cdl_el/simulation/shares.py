@@ -20,6 +20,7 @@ forking is unsafe (macOS), a run stays in one process.
 from __future__ import annotations
 
 import contextlib
+import itertools
 import mmap
 import multiprocessing
 import os
@@ -75,15 +76,35 @@ class _Coordination:
     RUNNING, STOPPED, DIVERGED, FAILED = 0, 1, 2, 3
 
     def __init__(self, processes: int) -> None:
-        self._page = mmap.mmap(-1, mmap.PAGESIZE)
+        self._page = mmap.mmap(-1, max(mmap.PAGESIZE, 8 * (2 + processes)))
         self._cells = np.frombuffer(self._page, dtype=np.int64, count=2 + processes)
         self._cells[:] = 0
         self._lock = multiprocessing.get_context("fork").Lock()
+        self._parent = os.getpid()
+
+    @contextlib.contextmanager
+    def _locked(self):
+        """The lock, held for microseconds; or None when it cannot be had, because the
+        process holding it was killed (out of memory, or the parent's hard exit on a second
+        Ctrl-C): after 5 s, or at once in a child whose parent is gone. The caller stops."""
+        for waited in itertools.count():
+            if self._lock.acquire(timeout=0.5):
+                break
+            orphan = os.getpid() != self._parent and os.getppid() != self._parent
+            if orphan or waited >= 10:
+                yield None
+                return
+        try:
+            yield self._lock
+        finally:
+            self._lock.release()
 
     def record(self, me: int, stop_here: bool = False) -> bool:
         """Process ``me`` wrote a record: whether it stops now. ``stop_here``: it asks for
         the stop (its caller's should_stop)."""
-        with self._lock:
+        with self._locked() as held:
+            if held is None:
+                return True
             counts = self._cells[2:]
             counts[me] += 1
             if stop_here and self._cells[0] == self.RUNNING:
@@ -95,10 +116,10 @@ class _Coordination:
     def stop(self, why: int, me: int, at: int) -> None:
         """Process ``me`` cannot go on (it diverged at record ``at``'s step, or failed):
         the others stop at that record, or at their next one if they passed it."""
-        with self._lock:
-            counts = self._cells[2:]
-            target = 0 if why == self.FAILED else max(
-                [at, *(int(c) + 1 for k, c in enumerate(counts) if k != me)])
+        with self._locked() as held:
+            if held is None:
+                return
+            target = 0 if why == self.FAILED else at
             if self._cells[0] == self.RUNNING or target < self._cells[1]:
                 self._cells[1] = target
             self._cells[0] = max(int(self._cells[0]), why)
@@ -109,6 +130,9 @@ def run_in_shares(loop: ClosedLoop, args: tuple, processes: int,
     """:meth:`ClosedLoop.run` (``args``: its arguments up to ``channel``) with the agents
     split over ``processes`` processes; ``idle`` runs in this process once its own share is
     done (a stop asked after that lets the others finish)."""
+    # The parent takes the first share, a smallest one: it finishes first and spends the
+    # wait on ``idle`` (a stop asked after that lets the others finish, a fraction of a
+    # second for shares that differ by one agent).
     shares = split(loop.N, processes)
     should_stop = args[6]
     page = _Coordination(len(shares))
