@@ -254,7 +254,7 @@ def execute(options: RunOptions, scenario: Scenario | None = None, *,
         The written :class:`Run` and its :class:`~cdl_el.results.Evaluation`.
     """
     from cdl_el.learner import learned
-    from cdl_el.results import evaluate, load_learned_models, write_run
+    from cdl_el.results import evaluate, load_learned_models, start_record_figures, write_run
 
     preparing = time.perf_counter()
     scn = prepare(options) if scenario is None else scenario
@@ -291,12 +291,19 @@ def execute(options: RunOptions, scenario: Scenario | None = None, *,
     if progress is not None and res.status != "completed":
         progress(duration, duration)  # the end, for a progress bar to close
     evaluating = time.perf_counter()
-    ev = evaluate(scn, res, mode)
+    # The figures of the records alone are rendered by another process meanwhile.
+    early = start_record_figures(scn, res, out) if options.figures else None
+    try:
+        ev = evaluate(scn, res, mode)
+    except BaseException:
+        if early is not None:
+            early.discard()
+        raise
     ev.metrics["reused_from"] = reused_from
     timings = {"prepare_s": prepared, "compile_s": res.compile_time,
                "simulation_s": res.wall_time,
                "evaluation_s": time.perf_counter() - evaluating}
-    write_run(out, scn, ev, figures=options.figures, timings=timings)
+    write_run(out, scn, ev, figures=options.figures, timings=timings, record_figures=early)
     # Read back what was written: a Run is its directory, whether just run or loaded.
     written = load_run(out)
     written._evaluation = ev

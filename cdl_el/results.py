@@ -18,6 +18,7 @@ import json
 import os
 import platform
 import shutil
+import signal
 import sys
 import time
 from dataclasses import dataclass
@@ -166,6 +167,82 @@ def _true_H_over_timeline(scn: Scenario, res: SimulationResult) -> NDArray:
     return H
 
 
+def figure_context(scn: Scenario) -> tuple[float, list[dict[str, Any]]]:
+    """The transient the figures shade and judging skips (``metrics.transient``, at most a
+    third of the run) [s], and the events with the time each took effect."""
+    cfg = scn.config
+    transient = min(cfg["metrics"]["transient"], cfg["simulation"]["duration"] / 3.0)
+    return transient, [{**e, "t_applied": t}
+                       for e, t in zip(scn.events, scn.event_times(), strict=True)]
+
+
+@dataclass
+class RecordFigures:
+    """Figures drawn from the records alone, being rendered by a forked process into
+    ``folder`` (:func:`start_record_figures`)."""
+
+    pid: int
+    folder: Path
+
+    def collect(self, into: Path) -> list[str]:
+        """Wait for them and move them into ``into``; returns the names it did not write
+        (all of them if it failed), for the caller to draw."""
+        from cdl_el.app.plots import RECORD_FIGURES
+
+        _, status = os.waitpid(self.pid, 0)
+        missing = []
+        for name in RECORD_FIGURES:
+            png = self.folder / f"{name}.png"
+            if status == 0 and png.is_file():
+                png.replace(into / png.name)
+            else:
+                missing.append(name)
+        self.discard()
+        return missing
+
+    def discard(self) -> None:
+        """Stop and reap the process (if still running) and remove its folder."""
+        try:
+            os.kill(self.pid, signal.SIGKILL)
+            os.waitpid(self.pid, 0)
+        except OSError:
+            pass
+        shutil.rmtree(self.folder, ignore_errors=True)
+
+
+def start_record_figures(scn: Scenario, res: SimulationResult, out: Path
+                         ) -> RecordFigures | None:
+    """Start rendering the figures drawn from the records alone (tracking, joints, weights,
+    estimator: :data:`cdl_el.app.plots.RECORD_FIGURES`) in a forked process, while this one
+    evaluates the run; :func:`write_run` collects them. None (the figures are then drawn
+    with the others) on one CPU or for a run without two records."""
+    from cdl_el.simulation.shares import available_processes
+
+    if available_processes() < 2 or len(res.t) < 2:
+        return None
+    folder = partial_path(out).with_name(partial_path(out).name + ".figures")
+    shutil.rmtree(folder, ignore_errors=True)
+    folder.mkdir(parents=True)
+    q_leader = scn.leader.reference(_leader_states(scn.leader, res.t))[0]
+    transient, events = figure_context(scn)
+    records = {"t": res.t, "q": res.q, "q_leader": q_leader, "W_norm": res.W_norm,
+               "chi_error": res.chi_error, "A_error": res.A_error}
+    pid = os.fork()
+    if pid == 0:  # pragma: no cover - runs in the child
+        code = 1
+        try:
+            from cdl_el.app.plots import DPI, RECORD_FIGURES, make_figures
+
+            figures = make_figures(records, {"summary": {"transient": transient},
+                                             "events": events}, only=RECORD_FIGURES)
+            for name, fig in figures.items():
+                fig.savefig(folder / f"{name}.png", dpi=DPI)
+            code = 0
+        finally:
+            os._exit(code)
+    return RecordFigures(pid, folder)
+
+
 def evaluate(scn: Scenario, res: SimulationResult, mode: str) -> Evaluation:
     """True H, tracking and learning figures for a finished (or partial) run."""
     cfg = scn.config
@@ -181,7 +258,7 @@ def evaluate(scn: Scenario, res: SimulationResult, mode: str) -> Evaluation:
     }
     track = np.linalg.norm(res.q - q_ref[:, None, :], axis=2) if len(res.t) else np.zeros((0,))
     mcfg = cfg["metrics"]
-    transient = min(mcfg["transient"], cfg["simulation"]["duration"] / 3.0)
+    transient, events = figure_context(scn)
     after = res.t >= transient - 1e-9
     period = leader.slowest_period
     tail_len = 2 * period if np.isfinite(period) else cfg["simulation"]["duration"] / 3.0
@@ -309,8 +386,7 @@ def evaluate(scn: Scenario, res: SimulationResult, mode: str) -> Evaluation:
                 max(max(a["torque_saturation_fraction"]) for a in agents)
                 if agents and "torque_saturation_fraction" in agents[0] else None),
         },
-        "events": [{**e, "t_applied": t} for e, t in zip(scn.events, scn.event_times(),
-                                                            strict=True)],
+        "events": events,
         "communication": communication,
         "warnings": ([communication["warning"]] if communication.get("warning") else [])
                     + _environment_warnings(scn),
@@ -392,9 +468,11 @@ def partial_path(out: Path) -> Path:
 
 
 def write_run(out: Path, scn: Scenario, ev: Evaluation, figures: bool = True,
-              timings: dict[str, float] | None = None) -> Path:
+              timings: dict[str, float] | None = None,
+              record_figures: RecordFigures | None = None) -> Path:
     """Write the run directory atomically: build ``<out>.partial``, then rename to ``out``.
-    ``timings`` receives ``figures_s`` and ``writing_s`` (the rest) [s]."""
+    ``timings`` receives ``figures_s`` and ``writing_s`` (the rest) [s]; ``record_figures``:
+    those already being rendered (:func:`start_record_figures`), collected here."""
     started = time.perf_counter()
     spent_on_figures = 0.0
     out = Path(out)
@@ -416,15 +494,25 @@ def write_run(out: Path, scn: Scenario, ev: Evaluation, figures: bool = True,
             model.save(tmp / "learned" / f"agent_{model.agent}.npz")
         _write_robots(tmp / "robots", scn)
         if figures and len(ev.trajectory["t"]) > 1:
-            from cdl_el.app.plots import write_figures
+            from cdl_el.app.plots import EVALUATION_FIGURES, write_figures
 
             drawing = time.perf_counter()
-            write_figures(tmp / "figures", ev)
+            if record_figures is None:
+                write_figures(tmp / "figures", ev)
+            else:
+                write_figures(tmp / "figures", ev, only=EVALUATION_FIGURES)
+                missing = record_figures.collect(tmp / "figures")
+                record_figures = None
+                if missing:  # its process failed: draw them here
+                    write_figures(tmp / "figures", ev, only=tuple(missing))
             spent_on_figures = time.perf_counter() - drawing
         tmp.rename(out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+    finally:
+        if record_figures is not None:
+            record_figures.discard()
     if timings is not None:
         timings["figures_s"] = spent_on_figures
         timings["writing_s"] = time.perf_counter() - started - spent_on_figures

@@ -87,3 +87,19 @@ def test_a_large_network_is_drawn_as_a_band_with_its_worst_agent():
     labels = [text.get_text() for text in figures["fig6_learned_dynamics"].legends[0].get_texts()]
     assert sorted({int(label.split()[1].rstrip(":")) for label in labels}) == [4, 10, 18, 22, 31]
     assert len(labels) == 2 * FIG6_WORST
+
+
+def test_record_figures_rendered_during_the_evaluation_are_the_same(tmp_path, monkeypatch):
+    """With two CPUs the figures of the records alone are rendered by a forked process while
+    the run is evaluated: each PNG is byte for byte the one drawn after the evaluation, and
+    no staging folder is left behind."""
+    from cdl_el.app.plots import RECORD_FIGURES, write_figures
+
+    monkeypatch.setenv("CDL_EL_PROCESSES", "2")
+    run = cdl_el.run(duration=3.0, out=tmp_path / "run")
+    again = write_figures(tmp_path / "again", run._evaluation, processes=1)
+    assert {p.name for p in again} == {p.name for p in (run.path / "figures").iterdir()}
+    for name in RECORD_FIGURES:
+        assert (run.path / "figures" / f"{name}.png").read_bytes() == \
+            (tmp_path / "again" / f"{name}.png").read_bytes(), name
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["again", "run"]

@@ -19,18 +19,27 @@ if TYPE_CHECKING:
     from cdl_el.results import Evaluation
 
 
-def write_figures(folder: Path, ev: Evaluation, processes: int | None = None) -> list[Path]:
+#: The figures drawn from the records alone (no evaluation): rendered while the run is
+#: evaluated (:func:`cdl_el.results.start_record_figures`).
+RECORD_FIGURES = ("fig3_tracking_error", "fig4_joint_tracking", "fig5_weight_convergence",
+                  "estimator_errors")
+#: The figures that need the evaluation (the saved models on the leader's orbit).
+EVALUATION_FIGURES = ("fig6_learned_dynamics",)
+
+
+def write_figures(folder: Path, ev: Evaluation, processes: int | None = None,
+                  only: tuple[str, ...] | None = None) -> list[Path]:
     """Write fig3..fig6 and the estimator errors into ``folder`` as PNG; returns the paths.
 
     Rendering (Agg, about 0.2 s a figure) is most of the time: the figures are shared out
     over ``processes`` forked processes (default: one per CPU this process may use,
     :func:`cdl_el.simulation.shares.available_processes`), by their number of panels. A
-    figure a child failed to write is written by the parent.
+    figure a child failed to write is written by the parent. ``only``: these figures alone.
     """
     from cdl_el.simulation.shares import available_processes
 
     folder.mkdir(parents=True, exist_ok=True)
-    figures = make_figures(ev.trajectory, ev.metrics, ev.orbit)
+    figures = make_figures(ev.trajectory, ev.metrics, ev.orbit, only=only)
     paths = {name: folder / f"{name}.png" for name in figures}
     workers = min(len(figures), processes or available_processes())
     loads: list[list[str]] = [[] for _ in range(max(1, workers))]
@@ -113,7 +122,8 @@ def _log_limits(ax, values: np.ndarray, decades: float) -> None:
 
 
 def make_figures(tr: dict[str, np.ndarray], metrics: dict,
-                 orbit: dict[str, np.ndarray] | None = None) -> dict[str, Figure]:
+                 orbit: dict[str, np.ndarray] | None = None,
+                 only: tuple[str, ...] | None = None) -> dict[str, Figure]:
     """The figures of a run, by name: ``fig3_tracking_error``, ``fig4_joint_tracking``,
     ``fig5_weight_convergence``, ``fig6_learned_dynamics`` (with ``orbit``: the saved model
     and RNEA on the leader's orbit) and ``estimator_errors``.
@@ -189,26 +199,33 @@ def make_figures(tr: dict[str, np.ndarray], metrics: dict,
             labels.append(lab)
         fig.legend(handles, labels, loc="outside right upper", fontsize=8)
 
+    def wanted(name: str) -> bool:
+        return only is None or name in only
+
     # Fig. 3: tracking error per agent, linear and log.
     err = np.linalg.norm(tr["q"] - tr["q_leader"][:, None, :], axis=2)
-    fig, axes = subplots(1, 2, 13, 4.2)
     worst_tracking = int(np.argmax(err[-1]))
-    agents(axes[0, 0], err[every], "")
-    agents(axes[0, 1], err[every], "", log=True)
-    axes[0, 0].set(xlabel="time [s]", ylabel=r"$|q_i - x_{01}|$ [rad]", title="Tracking error")
-    axes[0, 1].set(xlabel="time [s]", ylabel=r"$|q_i - x_{01}|$ [rad]",
-                   title="Tracking error (log scale)")
-    _log_limits(axes[0, 1], err[t > 0], 5)
-    for ax in axes.flat:
-        time_axis(ax)
-    legend(fig)
-    figures["fig3_tracking_error"] = fig
+    if wanted("fig3_tracking_error"):
+        fig, axes = subplots(1, 2, 13, 4.2)
+        agents(axes[0, 0], err[every], "")
+        agents(axes[0, 1], err[every], "", log=True)
+        axes[0, 0].set(xlabel="time [s]", ylabel=r"$|q_i - x_{01}|$ [rad]",
+                       title="Tracking error")
+        axes[0, 1].set(xlabel="time [s]", ylabel=r"$|q_i - x_{01}|$ [rad]",
+                       title="Tracking error (log scale)")
+        _log_limits(axes[0, 1], err[t > 0], 5)
+        for ax in axes.flat:
+            time_axis(ax)
+        legend(fig)
+        figures["fig3_tracking_error"] = fig
 
     rows, cols = _grid(n)
 
     def per_joint(name: str, key: str, label: str, ylabel, title, reference=None,
                   worst=None) -> None:
         """One panel per joint of signal ``tr[key]`` for every agent (and a reference)."""
+        if not wanted(name):
+            return
         fig, axes = subplots(rows, cols, 4.6 * cols + 2.0, 2.9 * rows)
         for j in range(n):
             ax = axes.flat[j]
@@ -233,7 +250,7 @@ def make_figures(tr: dict[str, np.ndarray], metrics: dict,
               lambda j: f"NN weights, joint {j + 1}")
 
     # Fig. 6: the saved model (Wbar^T S on the leader's orbit) against the true H (RNEA).
-    if orbit:
+    if orbit and wanted("fig6_learned_dynamics"):
         to, Hh, Ht = orbit["t"], orbit["H_hat"], orbit["H_rnea"]
         last = to >= to[-1] - metrics["summary"]["tail_duration"]
         fig, axes = subplots(rows, cols, 4.6 * cols + 2.0, 2.9 * rows + 0.4)
@@ -269,17 +286,18 @@ def make_figures(tr: dict[str, np.ndarray], metrics: dict,
         figures["fig6_learned_dynamics"] = fig
 
     # Estimator errors (Theorem 1).
-    fig, axes = subplots(1, 2, 13, 4.2)
-    agents(axes[0, 0], tr["chi_error"][every], "", log=True)
-    agents(axes[0, 1], tr["A_error"][every], "", log=True)
-    axes[0, 0].set(xlabel="time [s]", ylabel=r"$|\hat\chi_i - \chi_0|$ [rad, rad/s]",
-                   title="Estimator state error")
-    axes[0, 1].set(xlabel="time [s]", ylabel=r"$\|\hat A_i - A_0\|_F$ [1/s]",
-                   title="Estimator matrix error")
-    _log_limits(axes[0, 0], tr["chi_error"], 12)
-    _log_limits(axes[0, 1], tr["A_error"], 12)
-    for ax in axes.flat:
-        time_axis(ax)
-    legend(fig)
-    figures["estimator_errors"] = fig
+    if wanted("estimator_errors"):
+        fig, axes = subplots(1, 2, 13, 4.2)
+        agents(axes[0, 0], tr["chi_error"][every], "", log=True)
+        agents(axes[0, 1], tr["A_error"][every], "", log=True)
+        axes[0, 0].set(xlabel="time [s]", ylabel=r"$|\hat\chi_i - \chi_0|$ [rad, rad/s]",
+                       title="Estimator state error")
+        axes[0, 1].set(xlabel="time [s]", ylabel=r"$\|\hat A_i - A_0\|_F$ [1/s]",
+                       title="Estimator matrix error")
+        _log_limits(axes[0, 0], tr["chi_error"], 12)
+        _log_limits(axes[0, 1], tr["A_error"], 12)
+        for ax in axes.flat:
+            time_axis(ax)
+        legend(fig)
+        figures["estimator_errors"] = fig
     return figures
