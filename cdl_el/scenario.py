@@ -130,7 +130,7 @@ class Scenario:
     def processes(self) -> int:
         """How many processes integrate the arms (``simulation.processes``; "auto": one per
         CPU this process may use, :func:`cdl_el.simulation.shares.available_processes`), at
-        most one per agent. The numbers do not depend on it."""
+        most one per agent. The numbers do not depend on it beyond round-off."""
         wanted = self.config["simulation"]["processes"]
         available = available_processes()
         return min(self.N, available if wanted == AUTO else min(int(wanted), available))

@@ -177,7 +177,8 @@ class ClosedLoop:
                 up and which deliver, decided per step before its first stage (after the
                 timeline's actions of that step); None: the paper's ideal network.
             processes: Integrate the arms in this many processes (at most one per agent),
-                each a contiguous share of the agents, with the same numbers as one process
+                each a contiguous share of the agents, with the numbers of one process (to
+                round-off where an arm is alone in its share)
                 (:mod:`cdl_el.simulation.shares`). Layer 1 couples the agents only through
                 their estimates, which do not depend on the arms, so every process
                 integrates all of layer 1 and its own share of layer 2 and the plant, and

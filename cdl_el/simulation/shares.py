@@ -4,9 +4,11 @@ Layer 1 couples the agents, but only through their estimates (chihat_j, Ahat_j),
 dynamics never read an arm's state (SPEC section 3). So with the agents split into
 contiguous shares, every process integrates all of layer 1 (a few dozen numbers per agent)
 and the arms, layer 2 and weights of its own share, with the same RK4 steps in the same
-order: each agent's numbers are the ones one process computes, bit for bit
-(``tests/test_shares.py``), and the processes exchange nothing until the end, when each
-child sends its share's records and weights to the parent through a pipe.
+order: each agent's numbers are the ones one process computes (bit for bit on the paper in
+two processes; to round-off, 1e-13, where an arm is alone in its share, as Pinocchio's ABA
+rounds a smaller merged model differently; ``tests/test_shares.py``), and the processes
+exchange nothing until the end, when each child sends its share's records and weights to
+the parent through a pipe.
 
 The parent integrates the first share itself, reports progress and polls ``should_stop``.
 A stop, a divergence or a failure in any process goes through a shared page
