@@ -319,22 +319,16 @@ class ClosedLoop:
                         break
                 if step == steps:
                     break
-                acc = accel()
-                kernel(fw, iw, acc, 1, step)
-                acc = accel()
-                kernel(fw, iw, acc, 2, step)
-                acc = accel()
-                kernel(fw, iw, acc, 3, step)
-                acc = accel()
-                step += 1
-                if every_step_special:
-                    continue
-                special = min(steps, -(-step // record_every) * record_every,
-                              block_start + (block_rows - 1) // 2)
-                if pending:
-                    special = min(special, pending[0][0])
+                # The rest of this step, then the plain steps up to the next special one,
+                # whose stage 0 needs no check (it returns a code only on record steps).
+                special = step + 1
+                if not every_step_special:
+                    special = min(steps, -(-special // record_every) * record_every,
+                                  block_start + (block_rows - 1) // 2,
+                                  *(pending[0][:1] if pending else ()))
                 for plain in range(step, special):
-                    kernel(fw, iw, acc, 0, plain)
+                    if plain > step:
+                        kernel(fw, iw, acc, 0, plain)
                     acc = accel()
                     kernel(fw, iw, acc, 1, plain)
                     acc = accel()
@@ -342,7 +336,7 @@ class ClosedLoop:
                     acc = accel()
                     kernel(fw, iw, acc, 3, plain)
                     acc = accel()
-                step = max(step, special)
+                step = special
 
         wall = time.perf_counter() - started
         k_rec, n_window = int(iw[kn.I_K_REC]), int(iw[kn.I_N_WIN])
