@@ -31,6 +31,21 @@ def load_run(run_dir: Path) -> dict:
             "metrics": json.loads((run_dir / "metrics.json").read_text())}
 
 
+def paper_scenario(duration: float, **sections):
+    """The paper's scenario built for ``duration`` seconds, each given config section merged
+    into the paper's (a list, such as ``events``, replaces it)."""
+    from cdl_el import config
+    from cdl_el.scenario import build
+
+    raw = config.read_raw(config.bundled_config_path())
+    base = config.bundled_config_path().parent
+    raw["robots"]["urdf"] = [str((base / p).resolve()) for p in raw["robots"]["urdf"]]
+    raw["simulation"]["duration"] = duration
+    for key, value in sections.items():
+        raw[key] = value if isinstance(value, list) else {**raw.get(key, {}), **value}
+    return build(config.validate(raw, base))
+
+
 def saved_model_torque(path: Path, q: np.ndarray, dq: np.ndarray) -> np.ndarray:
     """Hhat(q, dq) of a learned/agent_<i>.npz by its documented formula, with NumPy only:
     S_k = exp(-sum_d ((Z_d - centers_kd) / eta_kd)^2), Hhat = weights^T S, Z = (q, dq)."""

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import paper_scenario
 
 from cdl_el import config
 from cdl_el.scenario import build
@@ -33,16 +34,6 @@ def test_fast_path_equals_reference_over_20s():
     assert np.abs(ref.dq).max() > 0.5
 
 
-def _paper(duration: float, **sections):
-    raw = config.read_raw(config.bundled_config_path())
-    base = config.bundled_config_path().parent
-    raw["robots"]["urdf"] = [str((base / p).resolve()) for p in raw["robots"]["urdf"]]
-    raw["simulation"]["duration"] = duration
-    for key, value in sections.items():
-        raw[key] = {**raw.get(key, {}), **value}
-    return build(config.validate(raw, base))
-
-
 @pytest.mark.parametrize("case", ["xhat2", "frozen_weights", "two_merged_groups"])
 def test_fast_path_equals_reference_in_other_modes(case):
     """The other code paths equal the reference too (max |q|, |dq| differences <= 1e-9):
@@ -50,9 +41,9 @@ def test_fast_path_equals_reference_in_other_modes(case):
     40 heterogeneous arms, more joints than one merged Pinocchio model holds."""
     W0, adapt, duration = None, True, 4.0
     if case == "xhat2":
-        scn = _paper(duration, controller={"reference_velocity": "xhat2"})
+        scn = paper_scenario(duration, controller={"reference_velocity": "xhat2"})
     elif case == "frozen_weights":
-        scn = _paper(duration)
+        scn = paper_scenario(duration)
         rng = np.random.default_rng(7)
         W0 = rng.normal(scale=2.0, size=(scn.N, scn.network.num_neurons, scn.n))
         adapt = False
@@ -60,7 +51,7 @@ def test_fast_path_equals_reference_in_other_modes(case):
         duration = 1.5
         N = 40
         rng = np.random.default_rng(N)
-        scn = _paper(duration, robots={"urdf": [str(REPO / "urdf" / "paper_robot_2.urdf")],
+        scn = paper_scenario(duration, robots={"urdf": [str(REPO / "urdf" / "paper_robot_2.urdf")],
                                        "agents": N, "heterogeneity": 0.2},
                      graph={"edges": [[int(rng.integers(0, i)), i, 1.0]
                                       for i in range(1, N + 1)]},
@@ -105,7 +96,7 @@ def test_fast_path_equals_reference_in_every_environment(world, tmp_path):
         sections["environment"] = {"noise_q": 1e-3, "noise_dq": 1e-2}
     else:
         sections["controller"] = {"torque_limit": [3.0, 1.0]}
-    scn = _paper(duration, **sections)
+    scn = paper_scenario(duration, **sections)
     if world == "friction":
         assert np.allclose(scn.plant.models[0].damping, 0.3)
     fast = scn.closed_loop().run(duration, 1e-3, 10, noise=scn.sensor_noise())
@@ -113,7 +104,7 @@ def test_fast_path_equals_reference_in_every_environment(world, tmp_path):
                    duration, 1e-3, 10, noise=scn.sensor_noise())
     assert np.abs(fast.dq - ref.dq).max() <= 1e-9
     assert np.abs(fast.q - ref.q).max() <= 1e-9
-    air = _paper(duration).closed_loop().run(duration, 1e-3, 10)
+    air = paper_scenario(duration).closed_loop().run(duration, 1e-3, 10)
     assert np.abs(fast.q - air.q).max() > 1e-4
     if world == "torque_limit":
         assert (np.abs(fast.tau) > np.array([3.0, 1.0])).any()  # the limit bound
@@ -143,13 +134,7 @@ def test_fast_path_equals_reference_over_imperfect_networks(case):
         graph = {"period": 0.02, "loss": 0.2}
         events = [{"t": 0.5, "kind": "agent_down", "agent": 3},
                   {"t": 1.0, "kind": "agent_up", "agent": 3}]
-    raw = config.read_raw(config.bundled_config_path())
-    base = config.bundled_config_path().parent
-    raw["simulation"]["duration"] = 2.0
-    raw["graph"] = {**raw.get("graph", {}), **graph}
-    if events:
-        raw["events"] = events
-    scn = build(config.validate(raw, base))
+    scn = paper_scenario(2.0, graph=graph, **({"events": events} if events else {}))
     channel = scn.channel()
     fast = scn.closed_loop().run(2.0, 1e-3, 10, timeline=scn.timeline(channel),
                                  channel=channel)
@@ -158,5 +143,5 @@ def test_fast_path_equals_reference_over_imperfect_networks(case):
                    scn.dq0, 2.0, 1e-3, 10, channel=channel, timeline=scn.timeline(channel))
     assert np.abs(fast.dq - ref.dq).max() <= 1e-9
     assert np.abs(fast.q - ref.q).max() <= 1e-9
-    ideal = _paper(2.0).closed_loop().run(2.0, 1e-3, 10)
+    ideal = paper_scenario(2.0).closed_loop().run(2.0, 1e-3, 10)
     assert np.abs(fast.chi_error - ideal.chi_error).max() > 1e-3

@@ -6,25 +6,13 @@ import itertools
 
 import numpy as np
 import pytest
+from conftest import paper_scenario
 
-from cdl_el import config
 from cdl_el.simulation import shares
 from cdl_el.simulation.closed_loop import SimulationResult
 
 FIELDS = ("q", "dq", "tau", "e", "r", "H_nn", "dqr", "ddqr", "xhat1", "W_norm", "chi_error",
           "A_error", "W_final", "W_bar")
-
-
-def _paper(duration: float, **sections):
-    from cdl_el.scenario import build
-
-    raw = config.read_raw(config.bundled_config_path())
-    base = config.bundled_config_path().parent
-    raw["robots"]["urdf"] = [str((base / p).resolve()) for p in raw["robots"]["urdf"]]
-    raw["simulation"]["duration"] = duration
-    for key, value in sections.items():
-        raw[key] = value if key == "events" else {**raw.get(key, {}), **value}
-    return build(config.validate(raw, base))
 
 
 def _run(scn, processes: int, **kwargs) -> SimulationResult:
@@ -62,7 +50,7 @@ def test_two_processes_give_the_numbers_of_one_bit_for_bit():
     """The paper scenario, 10 s, in 2 processes: every record, the final and the averaged
     weights equal one process's exactly; 3 and 5 processes agree to round-off (<= 1e-12:
     Pinocchio may round an arm's ABA differently in a smaller merged model)."""
-    scn = _paper(10.0, learning={"window": [5.0, 10.0]})
+    scn = paper_scenario(10.0, learning={"window": [5.0, 10.0]})
     one = _run(scn, 1)
     two = _run(scn, 2)
     assert one.status == two.status == "completed" and two.extra["processes"] == 2
@@ -76,7 +64,7 @@ def test_split_with_events_noise_fluid_and_a_lossy_channel():
     """Payload events, sensor noise, water and a lossy sampled channel with a failing link,
     in 2 processes: the same numbers as one (every process draws the same noise and
     losses, and applies every event)."""
-    scn = _paper(
+    scn = paper_scenario(
         6.0, environment={"preset": "underwater", "noise_q": 1e-3, "noise_dq": 1e-2},
         graph={"period": 0.01, "loss": 0.3},
         events=[{"t": 2.0, "kind": "payload", "agent": 4, "mass": 0.5},
@@ -88,7 +76,7 @@ def test_split_with_events_noise_fluid_and_a_lossy_channel():
 def test_a_divergence_in_another_process_stops_the_run_where_one_process_would():
     """Agent 3 (in the second process) diverges: the run ends "diverged" at the same step,
     with the same records and message as in one process."""
-    scn = _paper(5.0, simulation={"divergence_bound": 1.2})
+    scn = paper_scenario(5.0, simulation={"divergence_bound": 1.2})
     one, two = _run(scn, 1), _run(scn, 2)
     assert one.status == two.status == "diverged"
     assert "agent 3" in one.message and two.message == one.message
@@ -113,7 +101,7 @@ def test_a_stop_leaves_records_and_weights_of_one_process_stopped_there(slow_cal
             time.sleep(0.0005)  # the other process gets hundreds of records ahead
         return calls[0] > 100
 
-    scn = _paper(30.0, learning={"window": [0.5, 30.0]})
+    scn = paper_scenario(30.0, learning={"window": [0.5, 30.0]})
     res = _run(scn, 2, should_stop=stop)
     kept = len(res.t)
     assert res.status == "interrupted" and kept >= 101
@@ -176,7 +164,7 @@ def test_a_failing_process_stops_the_others_and_its_error_surfaces():
         calls[0] += 1
         return False
 
-    scn = _paper(30.0)
+    scn = paper_scenario(30.0)
     with pytest.raises(RuntimeError, match="boom in a child"):
         scn.closed_loop().run(30.0, 1e-3, 10, None, 1e3, should_stop=count,
                               timeline=[(1000, fail_in_the_child)], processes=2)
