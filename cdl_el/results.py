@@ -227,20 +227,15 @@ def start_record_figures(scn: Scenario, res: SimulationResult, out: Path
     transient, events = figure_context(scn)
     records = {"t": res.t, "q": res.q, "q_leader": q_leader, "W_norm": res.W_norm,
                "chi_error": res.chi_error, "A_error": res.A_error}
-    pid = os.fork()
-    if pid == 0:  # pragma: no cover - runs in the child
-        code = 1
-        try:
-            from cdl_el.app.plots import DPI, RECORD_FIGURES, make_figures
+    from cdl_el.app.plots import DPI, RECORD_FIGURES, in_child, make_figures
 
-            figures = make_figures(records, {"summary": {"transient": transient},
-                                             "events": events}, only=RECORD_FIGURES)
-            for name, fig in figures.items():
-                fig.savefig(folder / f"{name}.png", dpi=DPI)
-            code = 0
-        finally:
-            os._exit(code)
-    return RecordFigures(pid, folder)
+    def draw() -> None:
+        figures = make_figures(records, {"summary": {"transient": transient},
+                                         "events": events}, only=RECORD_FIGURES)
+        for name, fig in figures.items():
+            fig.savefig(folder / f"{name}.png", dpi=DPI)
+
+    return RecordFigures(in_child(draw), folder)
 
 
 def evaluate(scn: Scenario, res: SimulationResult, mode: str) -> Evaluation:

@@ -8,6 +8,7 @@ working); :func:`write_figures` saves them as PNG.
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -17,6 +18,20 @@ if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
     from cdl_el.results import Evaluation
+
+
+def in_child(work: Callable[[], None]) -> int:
+    """Run ``work`` (drawing figures) in a forked process and return its pid; the process
+    exits with 0 once it is done, 1 if it failed (its parent then draws what is missing)."""
+    pid = os.fork()
+    if pid == 0:  # pragma: no cover - runs in the child
+        code = 1
+        try:
+            work()
+            code = 0
+        finally:
+            os._exit(code)
+    return pid
 
 
 #: The figures drawn from the records alone (no evaluation): rendered while the run is
@@ -48,16 +63,11 @@ def write_figures(folder: Path, ev: Evaluation, processes: int | None = None,
     children = []
     if workers > 1 and hasattr(os, "fork"):
         for names in loads[1:]:
-            pid = os.fork()
-            if pid == 0:  # pragma: no cover - runs in the child
-                code = 1
-                try:
-                    for name in names:
-                        figures[name].savefig(paths[name], dpi=DPI)
-                    code = 0
-                finally:
-                    os._exit(code)
-            children.append((pid, names))
+            def draw(names: list[str] = names) -> None:
+                for name in names:
+                    figures[name].savefig(paths[name], dpi=DPI)
+
+            children.append((in_child(draw), names))
     else:
         loads = [list(figures)]
     try:
