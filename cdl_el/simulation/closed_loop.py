@@ -187,13 +187,15 @@ class ClosedLoop:
             idle: With several processes, called once the caller's process has integrated
                 its share, while the others finish theirs (e.g. imports the next step needs).
         """
-        args = (duration, dt, record_every, window, divergence_bound, progress, should_stop,
-                monitor, timeline, leakage_off_at, noise, channel)
+        arguments = {"duration": duration, "dt": dt, "record_every": record_every, "window": window,
+               "divergence_bound": divergence_bound, "progress": progress,
+               "should_stop": should_stop, "monitor": monitor, "timeline": timeline,
+               "leakage_off_at": leakage_off_at, "noise": noise, "channel": channel}
         if processes > 1 and self.N > 1 and monitor is None:
             from cdl_el.simulation import shares
 
-            return shares.run_in_shares(self, args, min(processes, self.N), idle)
-        return self.integrate(*args)
+            return shares.run_in_shares(self, arguments, min(processes, self.N), idle)
+        return self.integrate(**arguments)
 
     def integrate(
         self,

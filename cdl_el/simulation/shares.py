@@ -32,7 +32,7 @@ import sys
 import time
 import traceback
 from collections.abc import Callable
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -127,16 +127,16 @@ class _Coordination:
             self._cells[0] = max(int(self._cells[0]), why)
 
 
-def run_in_shares(loop: ClosedLoop, args: tuple, processes: int,
+def run_in_shares(loop: ClosedLoop, arguments: dict[str, Any], processes: int,
                   idle: Callable[[], None] | None = None) -> SimulationResult:
-    """:meth:`ClosedLoop.run` (``args``: its arguments up to ``channel``) with the agents
-    split over ``processes`` processes; ``idle`` runs in this process once its own share is
-    done (a stop asked after that lets the others finish)."""
+    """:meth:`ClosedLoop.run` (``arguments``: its arguments up to ``channel``, by name)
+    with the agents split over ``processes`` processes; ``idle`` runs in this process once
+    its own share is done (a stop asked after that lets the others finish)."""
     # The parent takes the first share, a smallest one: it finishes first and spends the
     # wait on ``idle`` (a stop asked after that lets the others finish, a fraction of a
     # second for shares that differ by one agent).
     shares = split(loop.N, processes)
-    should_stop = args[6]
+    should_stop = arguments["should_stop"]
     page = _Coordination(len(shares))
     # Compile (or load) the kernels and the plant's compiled parts once, before the fork:
     # the children inherit them instead of each compiling its own.
@@ -160,7 +160,7 @@ def run_in_shares(loop: ClosedLoop, args: tuple, processes: int,
                     raise
                 if pid == 0:  # pragma: no cover - runs in the child (coverage not kept)
                     os.close(read)
-                    _child(loop, args, share, me, page, parent, write, blocked)
+                    _child(loop, arguments, share, me, page, parent, write, blocked)
                 os.close(write)
                 children.append((pid, read, share))
         finally:
@@ -170,7 +170,7 @@ def run_in_shares(loop: ClosedLoop, args: tuple, processes: int,
             return page.record(0, should_stop is not None and should_stop())
 
         started = time.perf_counter()
-        own = loop.integrate(*args[:6], parent_should_stop, *args[7:], share=shares[0])
+        own = loop.integrate(**{**arguments, "should_stop": parent_should_stop}, share=shares[0])
         if own.status == "diverged":
             page.stop(page.DIVERGED, 0, len(own.t) + 1)
         parts = [(shares[0], _share_of(own, shares[0]))]
@@ -203,7 +203,7 @@ def run_in_shares(loop: ClosedLoop, args: tuple, processes: int,
     return _assemble(own, parts, wall)
 
 
-def _child(loop: ClosedLoop, args: tuple, share: tuple[int, int], me: int,
+def _child(loop: ClosedLoop, arguments: dict[str, Any], share: tuple[int, int], me: int,
            page: _Coordination, parent: int, write: int,
            blocked: set) -> None:  # pragma: no cover - runs in the child
     """Integrate ``share``, send its part through ``write``, and exit (never returns)."""
@@ -216,7 +216,8 @@ def _child(loop: ClosedLoop, args: tuple, share: tuple[int, int], me: int,
         def should_stop() -> bool:
             return page.record(me) or os.getppid() != parent
 
-        res = loop.integrate(*args[:5], None, should_stop, None, *args[8:], share=share)
+        res = loop.integrate(**{**arguments, "progress": None, "should_stop": should_stop,
+                                "monitor": None}, share=share)
         if res.status == "diverged":
             page.stop(page.DIVERGED, me, len(res.t) + 1)
         payload = pickle.dumps(_share_of(res, share), protocol=pickle.HIGHEST_PROTOCOL)
