@@ -176,13 +176,16 @@ def figure_context(scn: Scenario) -> tuple[float, list[dict[str, Any]]]:
                        for e, t in zip(scn.events, scn.event_times(), strict=True)]
 
 
-@dataclass
+@dataclass(eq=False)  # hashed by identity: kept in _RENDERING
 class RecordFigures:
     """Figures drawn from the records alone, being rendered by a forked process into
     ``folder`` (:func:`start_record_figures`)."""
 
-    pid: int
+    pid: int  # 0 until the process is started
     folder: Path
+
+    def __post_init__(self) -> None:
+        _RENDERING.add(self)
 
     def collect(self, into: Path) -> list[str]:
         """Wait for them and move them into ``into``; returns the names it did not write
@@ -202,12 +205,26 @@ class RecordFigures:
 
     def discard(self) -> None:
         """Stop and reap the process (if still running) and remove its folder."""
-        try:
-            os.kill(self.pid, signal.SIGKILL)
-            os.waitpid(self.pid, 0)
-        except OSError:
-            pass
+        _RENDERING.discard(self)
+        if self.pid > 0:  # (0: not started yet; os.kill(0) would signal the whole group)
+            try:
+                os.kill(self.pid, signal.SIGKILL)
+                os.waitpid(self.pid, 0)
+            except OSError:
+                pass
         shutil.rmtree(self.folder, ignore_errors=True)
+
+
+#: The record figures being rendered by this process's children: a hard exit (a second
+#: Ctrl-C, :func:`discard_rendering`) must not leave their processes or folders behind.
+_RENDERING: set[RecordFigures] = set()
+
+
+def discard_rendering() -> None:
+    """Stop every record-figure process this process started and remove their folders
+    (before a hard exit, which skips ``finally`` blocks)."""
+    for pending in list(_RENDERING):
+        pending.discard()
 
 
 def start_record_figures(scn: Scenario, res: SimulationResult, out: Path
@@ -221,6 +238,8 @@ def start_record_figures(scn: Scenario, res: SimulationResult, out: Path
     if available_processes() < 2 or len(res.t) < 2:
         return None
     folder = partial_path(out).with_name(partial_path(out).name + ".figures")
+    # Registered before the folder exists: a hard exit from here on removes it.
+    pending = RecordFigures(0, folder)
     shutil.rmtree(folder, ignore_errors=True)
     folder.mkdir(parents=True)
     q_leader = scn.leader.reference(_leader_states(scn.leader, res.t))[0]
@@ -235,7 +254,8 @@ def start_record_figures(scn: Scenario, res: SimulationResult, out: Path
         for name, fig in figures.items():
             fig.savefig(folder / f"{name}.png", dpi=DPI)
 
-    return RecordFigures(in_child(draw), folder)
+    pending.pid = in_child(draw)
+    return pending
 
 
 def evaluate(scn: Scenario, res: SimulationResult, mode: str) -> Evaluation:

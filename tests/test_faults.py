@@ -110,6 +110,43 @@ def test_second_sigint_exits_at_once(tmp_path):
     assert not [p for p in os.listdir(tmp_path) if p.startswith("run")], log
 
 
+_SECOND_SIGINT_WHILE_RENDERING = """
+import os, signal, sys
+from pathlib import Path
+from cdl_el import config, results
+from cdl_el.app.cli import _StopFlag
+from cdl_el.scenario import build
+
+out = Path(sys.argv[1])
+raw = config.read_raw(config.bundled_config_path())
+raw["simulation"]["duration"] = 1.0
+scn = build(config.validate(raw, config.bundled_config_path().parent))
+res = scn.closed_loop().run(1.0, 1e-3, 10)
+with _StopFlag(partial=results.partial_path(out)) as stop:
+    stop.requested = True  # the first Ctrl-C, already received
+    results.partial_path(out).mkdir()
+    pending = results.start_record_figures(scn, res, out)
+    assert pending is not None and pending.folder.is_dir()
+    print(pending.pid, flush=True)
+    os.kill(os.getpid(), signal.SIGINT)  # the second, while its figures are rendered
+    signal.pause()
+"""
+
+
+def test_second_sigint_while_figures_render_leaves_nothing(tmp_path):
+    """A second Ctrl-C that lands while the record figures are being rendered (during the
+    evaluation) exits with 130, stops their process and leaves no folder behind."""
+    proc = subprocess.run([sys.executable, "-c", _SECOND_SIGINT_WHILE_RENDERING,
+                           str(tmp_path / "run")], capture_output=True, text=True,
+                          timeout=120, env={**os.environ, "CDL_EL_PROCESSES": "2"})
+    assert proc.returncode == 130, proc.stderr
+    assert "second interrupt" in proc.stderr
+    assert os.listdir(tmp_path) == [], os.listdir(tmp_path)
+    child = int(proc.stdout.split()[0])
+    with pytest.raises(ProcessLookupError):  # reaped by the process that exited
+        os.kill(child, 0)
+
+
 def test_reruns_are_bit_identical(tmp_path):
     """Same config and seed: byte-identical trajectory.npz and learned models."""
     runs = []

@@ -8,6 +8,7 @@ working); :func:`write_figures` saves them as PNG.
 from __future__ import annotations
 
 import os
+import signal
 from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -27,6 +28,10 @@ def in_child(work: Callable[[], None]) -> int:
     if pid == 0:  # pragma: no cover - runs in the child
         code = 1
         try:
+            # A Ctrl-C (sent to the whole group) and SIGTERM are the parent's to act on: it
+            # stops or removes this process (and would otherwise hear of it twice).
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
+            signal.signal(signal.SIGTERM, signal.SIG_IGN)
             work()
             code = 0
         finally:
