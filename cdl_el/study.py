@@ -319,6 +319,32 @@ def run_case(case: Case) -> dict[str, Any]:
 
 
 @contextlib.contextmanager
+def _interrupt_flag():
+    """An event the first SIGINT sets, for a loop to poll (the previous handler is back for
+    a second one). A KeyboardInterrupt raised at an arbitrary point of Dask's machinery
+    could be lost (in a finaliser or a callback) and the sweep would run on; a flag cannot.
+    Outside the main thread, where Python delivers no signal, the event is never set."""
+    import signal
+    import threading
+
+    flag = threading.Event()
+    if threading.current_thread() is not threading.main_thread():
+        yield flag
+        return
+    previous = signal.getsignal(signal.SIGINT)
+
+    def handle(signum: int, frame: object) -> None:
+        flag.set()
+        signal.signal(signal.SIGINT, previous)
+
+    signal.signal(signal.SIGINT, handle)
+    try:
+        yield flag
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+@contextlib.contextmanager
 def _environment(**values: str):
     """Environment variables set for the duration of a block, restored after it."""
     before = {k: os.environ.get(k) for k in values}
@@ -429,16 +455,24 @@ def execute_sweep(base: RunOptions, grid: Mapping[str, Sequence[Any]], seeds: Se
             futures = {client.submit(run_case, c, key=f"cdl-el-{c.id}-{c.config_hash}",
                                      pure=False): c for c in todo}
             try:
-                for future in as_completed(list(futures)):
-                    try:
-                        row = future.result()
-                    except Exception as exc:  # the task itself died (KilledWorker, ...)
-                        row = _failed_row(futures[future], "failed",
-                                          f"{type(exc).__name__}: {exc}")
-                    rows[row["case"]] = row
-                    done += 1
-                    if progress is not None:
-                        progress(done, len(cases))
+                pending = as_completed(list(futures))
+                stop = stack.enter_context(_interrupt_flag())
+                while not pending.is_empty():
+                    if stop.is_set():
+                        raise KeyboardInterrupt
+                    batch = pending.next_batch(block=False)
+                    if not batch:
+                        stop.wait(0.1)
+                    for future in batch:
+                        try:
+                            row = future.result()
+                        except Exception as exc:  # the task itself died (KilledWorker, ...)
+                            row = _failed_row(futures[future], "failed",
+                                              f"{type(exc).__name__}: {exc}")
+                        rows[row["case"]] = row
+                        done += 1
+                        if progress is not None:
+                            progress(done, len(cases))
             except KeyboardInterrupt:
                 interrupted = True
                 client.cancel(list(futures))
