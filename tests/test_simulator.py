@@ -49,6 +49,75 @@ def test_true_H_equals_rnea_when_tracking_exactly():
                                                                        ddq[:, i]), atol=1e-10)
 
 
+def _options(robot: str, environment: str):
+    from cdl_el.api import RunOptions
+
+    return RunOptions(duration=5.0, heterogeneity=0.3, seed=3, agents=4,
+                      environment=environment, robot=None if robot == "paper" else robot,
+                      urdf=None if robot != "paper" else
+                      config.bundled_config_path().parent.parent / "urdf" /
+                      "paper_robot_1.urdf")
+
+
+@pytest.mark.parametrize("robot, environment", [("paper", "air"), ("ur5", "air"),
+                                                ("double_pendulum_continuous", "underwater")])
+def test_true_H_equals_crba_coriolis_gravity_of_each_agent(robot, environment):
+    """H = M(q) qr'' + C(q, q') qr' + g(q) - tau_env with qr' != q', from each agent's own
+    model by CRBA, Coriolis matrix and gravity (the plant computes M qr'' + g by one RNEA
+    at rest, for every agent of a merged group at once)."""
+    import pinocchio as pin
+
+    from cdl_el.api import prepare
+    from cdl_el.world.plant import symmetric
+
+    scn = prepare(_options(robot, environment))
+    plant = scn.plant
+    rng = np.random.default_rng(1)
+    q, dq, dqr, ddqr = (rng.normal(size=(40, scn.N, scn.n)) for _ in range(4))
+    H = plant.true_H(q, dq, dqr, ddqr)
+    want = np.empty_like(H)
+    for i, model in enumerate(plant.models):
+        data = model.createData()
+        for t in range(len(q)):
+            qi = plant._config(i, q[t, i])
+            want[t, i] = (symmetric(pin.crba(model, data, qi)) @ ddqr[t, i]
+                          + pin.computeCoriolisMatrix(model, data, qi, dq[t, i]) @ dqr[t, i]
+                          + pin.computeGeneralizedGravity(model, data, qi))
+    world = plant.environment_torque(q, dq)
+    if world is not None:
+        want -= world
+    np.testing.assert_allclose(H, want, rtol=1e-12, atol=1e-12 * np.abs(want).max())
+
+
+@pytest.mark.parametrize("robot, environment", [("paper", "air"),
+                                                ("double_pendulum_continuous", "underwater")])
+def test_inverse_dynamics_all_equals_each_agents_rnea(robot, environment):
+    """The orbit's RNEA of every agent at once (one call per merged group and sample)
+    equals Pinocchio's RNEA of each agent's own model, agent by agent (heterogeneous arms,
+    so that a misplaced agent shows; continuous joints; the world's term where there is
+    one, tested in test_environment)."""
+    import pinocchio as pin
+
+    from cdl_el.api import prepare
+
+    scn = prepare(_options(robot, environment))
+    rng = np.random.default_rng(4)
+    q, dq, ddq = (rng.normal(size=(6, scn.n)) for _ in range(3))
+    got = scn.plant.inverse_dynamics_all(q, dq, ddq)
+    assert got.shape == (6, scn.N, scn.n)
+    for i, model in enumerate(scn.plant.models):
+        data = model.createData()
+        for t in range(6):
+            qi = scn.plant._config(i, q[t])
+            want = pin.rnea(model, data, qi, dq[t], ddq[t])
+            if scn.plant.forces is not None:
+                want = want - scn.plant.forces(q[t][None, None], dq[t][None, None],
+                                               slice(i, i + 1))[0, 0]
+            np.testing.assert_allclose(got[t, i], want, rtol=1e-12, atol=1e-12)
+    # The agents differ: a result taken from the wrong agent would fail above.
+    assert np.abs(got[:, 0] - got[:, 1]).max() > 1e-3
+
+
 @pytest.mark.parametrize("variant", ["estimator_derivative", "xhat2"])
 def test_record_layout_and_reference_derivatives(variant):
     """Records at 100 Hz; recorded qr' and qr'' are consistent (finite differences), for

@@ -273,9 +273,9 @@ class Plant:
         """H = M(q) qr'' + C(q, q') qr' + g(q) - tau_env(q, q') for samples (..., N, n);
         same shape out.
 
-        Per merged group and sample, three Pinocchio calls (CRBA, Coriolis matrix, gravity)
-        serve every agent of the group; the products are then taken for a chunk of samples
-        at once.
+        Per merged group and sample, two Pinocchio calls serve every agent of the group:
+        RNEA at zero velocity, M(q) qr'' + g(q), and the Coriolis matrix C(q, q'), whose
+        product with qr' is then taken for a chunk of samples at once.
         """
         q, dq, dqr, ddqr = (np.asarray(a, dtype=float) for a in (q, dq, dqr, ddqr))
         shape = q.shape
@@ -285,21 +285,18 @@ class Plant:
         for lo, hi, m, d, neutral in self.groups:
             nv = hi - lo
             continuous = m.nq != m.nv
+            at_rest = np.zeros(nv)
             for t0 in range(0, T, chunk):
                 t1 = min(T, t0 + chunk)
-                M = np.empty((t1 - t0, nv, nv))
-                C = np.empty_like(M)
-                g = np.empty((t1 - t0, nv))
+                C = np.empty((t1 - t0, nv, nv))
                 for k in range(t1 - t0):
                     qg = flat[0][t0 + k, lo:hi]
                     if continuous:
                         qg = pin.integrate(m, neutral, qg)
-                    M[k] = pin.crba(m, d, qg)
+                    # M qr'' + g, written into this sample's row of the output.
+                    out[t0 + k, lo:hi] = pin.rnea(m, d, qg, at_rest, flat[3][t0 + k, lo:hi])
                     C[k] = pin.computeCoriolisMatrix(m, d, qg, flat[1][t0 + k, lo:hi])
-                    g[k] = pin.computeGeneralizedGravity(m, d, qg)
-                out[t0:t1, lo:hi] = (
-                    (symmetric(M) @ flat[3][t0:t1, lo:hi, None])[..., 0]
-                    + (C @ flat[2][t0:t1, lo:hi, None])[..., 0] + g)
+                out[t0:t1, lo:hi] += (C @ flat[2][t0:t1, lo:hi, None])[..., 0]
         out = out.reshape(shape)
         env = self.environment_torque(q, dq)
         return out if env is None else out - env
@@ -315,12 +312,13 @@ class Plant:
             a, b = lo // n, hi // n
             k = b - a
             continuous = m.nq != m.nv
+            # Every agent of the group at the same sample: the samples repeated k times
+            # along the joints, for all samples at once (np.tile per sample cost more than
+            # the RNEA calls).
+            qk, dqk, ddqk = (np.tile(v, (1, k)) for v in (q, dq, ddq))
             for t in range(T):
-                qg = np.tile(q[t], k)
-                if continuous:
-                    qg = pin.integrate(m, neutral, qg)
-                out[t, a:b] = pin.rnea(m, d, qg, np.tile(dq[t], k),
-                                       np.tile(ddq[t], k)).reshape(k, n)
+                qg = pin.integrate(m, neutral, qk[t]) if continuous else qk[t]
+                out[t, a:b] = pin.rnea(m, d, qg, dqk[t], ddqk[t]).reshape(k, n)
         if self.forces is not None:
             shape = (T, self.N, n)
             out -= self.forces(np.broadcast_to(q[:, None, :], shape).copy(),
