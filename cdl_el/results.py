@@ -179,7 +179,11 @@ def figure_context(scn: Scenario) -> tuple[float, list[dict[str, Any]]]:
 @dataclass(eq=False)  # hashed by identity: kept in _RENDERING
 class RecordFigures:
     """Figures drawn from the records alone, being rendered by a forked process into
-    ``folder`` (:func:`start_record_figures`)."""
+    ``folder`` (:func:`start_record_figures`).
+
+    Each figure is claimed before it is drawn, by whoever creates its claim file first: the
+    process takes them in order, and the caller, once done with its own work, takes the
+    last unclaimed ones (:meth:`claim_last`), so that neither waits long on the other."""
 
     pid: int  # 0 until the process is started
     folder: Path
@@ -187,15 +191,36 @@ class RecordFigures:
     def __post_init__(self) -> None:
         _RENDERING.add(self)
 
-    def collect(self, into: Path) -> list[str]:
-        """Wait for them and move them into ``into``; returns the names it did not write
-        (all of them if it failed), for the caller to draw."""
+    def claim(self, name: str) -> bool:
+        """Whether this caller now owns figure ``name`` (nobody had claimed it)."""
+        try:
+            os.close(os.open(self.folder / f"{name}.claim", os.O_CREAT | os.O_EXCL))
+        except FileExistsError:
+            return False
+        return True
+
+    def claim_last(self) -> str | None:
+        """The last of the figures nobody has claimed yet, now this caller's; None if the
+        process has claimed them all."""
+        from cdl_el.app.plots import RECORD_FIGURES
+
+        for name in reversed(RECORD_FIGURES):
+            if self.claim(name):
+                return name
+        return None
+
+    def collect(self, into: Path, drawn: tuple[str, ...] = ()) -> list[str]:
+        """Wait for the process and move its figures into ``into``; returns the names
+        neither it wrote (all of its own if it failed) nor are in ``drawn`` (those the
+        caller claimed and drew), for the caller to draw."""
         from cdl_el.app.plots import RECORD_FIGURES
 
         _, status = os.waitpid(self.pid, 0)
         missing = []
         for name in RECORD_FIGURES:
             png = self.folder / f"{name}.png"
+            if name in drawn:
+                continue
             if status == 0 and png.is_file():
                 png.replace(into / png.name)
             else:
@@ -249,10 +274,11 @@ def start_record_figures(scn: Scenario, res: SimulationResult, out: Path
     from cdl_el.app.plots import DPI, RECORD_FIGURES, in_child, make_figures
 
     def draw() -> None:
-        figures = make_figures(records, {"summary": {"transient": transient},
-                                         "events": events}, only=RECORD_FIGURES)
-        for name, fig in figures.items():
-            fig.savefig(folder / f"{name}.png", dpi=DPI)
+        for name in RECORD_FIGURES:
+            if pending.claim(name):
+                figure = make_figures(records, {"summary": {"transient": transient},
+                                                "events": events}, only=(name,))[name]
+                figure.savefig(folder / f"{name}.png", dpi=DPI)
 
     pending.pid = in_child(draw)
     return pending
@@ -516,7 +542,12 @@ def write_run(out: Path, scn: Scenario, ev: Evaluation, figures: bool = True,
                 write_figures(tmp / "figures", ev)
             else:
                 write_figures(tmp / "figures", ev, only=EVALUATION_FIGURES)
-                missing = record_figures.collect(tmp / "figures")
+                # Then the record figures that process has not started yet, from the last.
+                drawn: list[str] = []
+                while (name := record_figures.claim_last()) is not None:
+                    write_figures(tmp / "figures", ev, processes=1, only=(name,))
+                    drawn.append(name)
+                missing = record_figures.collect(tmp / "figures", tuple(drawn))
                 record_figures = None
                 if missing:  # its process failed: draw them here
                     write_figures(tmp / "figures", ev, only=tuple(missing))

@@ -89,6 +89,26 @@ def test_a_large_network_is_drawn_as_a_band_with_its_worst_agent():
     assert len(labels) == 2 * FIG6_WORST
 
 
+def test_record_figures_are_claimed_once_from_either_end(tmp_path):
+    """A record figure goes to whoever claims it first, and only to them: the rendering
+    process takes them in order, the caller from the last one; nothing is left to claim
+    once every figure has an owner."""
+    from cdl_el.app.plots import RECORD_FIGURES
+    from cdl_el.results import RecordFigures
+
+    pending = RecordFigures(0, tmp_path)
+    try:
+        assert pending.claim(RECORD_FIGURES[0])
+        assert not pending.claim(RECORD_FIGURES[0])
+        assert pending.claim_last() == RECORD_FIGURES[-1]
+        taken = [pending.claim_last() for _ in RECORD_FIGURES]
+        assert taken[: len(RECORD_FIGURES) - 2] == list(RECORD_FIGURES[-2:0:-1])
+        assert set(taken[len(RECORD_FIGURES) - 2 :]) == {None}
+    finally:
+        pending.discard()
+    assert not tmp_path.exists()
+
+
 def test_record_figures_rendered_during_the_evaluation_are_the_same(tmp_path, monkeypatch):
     """With two CPUs the figures of the records alone are rendered by a forked process while
     the run is evaluated: each PNG is byte for byte the one drawn after the evaluation, and
