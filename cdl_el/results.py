@@ -18,7 +18,6 @@ import json
 import os
 import platform
 import shutil
-import signal
 import sys
 import time
 from dataclasses import dataclass
@@ -213,9 +212,10 @@ class RecordFigures:
         """Wait for the process and move its figures into ``into``; returns the names
         neither it wrote (all of its own if it failed) nor are in ``drawn`` (those the
         caller claimed and drew), for the caller to draw."""
-        from cdl_el.app.plots import RECORD_FIGURES
+        from cdl_el.app.plots import RECORD_FIGURES, reap
 
-        _, status = os.waitpid(self.pid, 0)
+        status = reap(self.pid)
+        self.pid = 0  # reaped: the pid may be another process's from now on
         missing = []
         for name in RECORD_FIGURES:
             png = self.folder / f"{name}.png"
@@ -229,15 +229,15 @@ class RecordFigures:
         return missing
 
     def discard(self) -> None:
-        """Stop and reap the process (if still running) and remove its folder."""
-        _RENDERING.discard(self)
-        if self.pid > 0:  # (0: not started yet; os.kill(0) would signal the whole group)
-            try:
-                os.kill(self.pid, signal.SIGKILL)
-                os.waitpid(self.pid, 0)
-            except OSError:
-                pass
+        """Kill and reap the process unless it was reaped already, and remove its folder;
+        forgotten last, so that a hard exit meanwhile still finds it (twice is harmless)."""
+        if self.pid > 0:  # (0: not started, or reaped)
+            from cdl_el.app.plots import kill
+
+            kill(self.pid)
+            self.pid = 0
         shutil.rmtree(self.folder, ignore_errors=True)
+        _RENDERING.discard(self)
 
 
 #: The record figures being rendered by this process's children: a hard exit (a second
@@ -246,8 +246,13 @@ _RENDERING: set[RecordFigures] = set()
 
 
 def discard_rendering() -> None:
-    """Stop every record-figure process this process started and remove their folders
-    (before a hard exit, which skips ``finally`` blocks)."""
+    """Stop every figure process this process started and remove the record figures'
+    folders (before a hard exit, which skips ``finally`` blocks)."""
+    # Looked up, not imported: this runs in a signal handler, possibly while the plots
+    # module is half imported (it has started no process then).
+    stop_children = getattr(sys.modules.get("cdl_el.app.plots"), "stop_children", None)
+    if stop_children is not None:
+        stop_children()
     for pending in list(_RENDERING):
         pending.discard()
 
@@ -263,15 +268,14 @@ def start_record_figures(scn: Scenario, res: SimulationResult, out: Path
     if available_processes() < 2 or len(res.t) < 2:
         return None
     folder = partial_path(out).with_name(partial_path(out).name + ".figures")
-    # Registered before the folder exists: a hard exit from here on removes it.
-    pending = RecordFigures(0, folder)
-    shutil.rmtree(folder, ignore_errors=True)
-    folder.mkdir(parents=True)
     q_leader = scn.leader.reference(_leader_states(scn.leader, res.t))[0]
     transient, events = figure_context(scn)
     records = {"t": res.t, "q": res.q, "q_leader": q_leader, "W_norm": res.W_norm,
                "chi_error": res.chi_error, "A_error": res.A_error}
     from cdl_el.app.plots import DPI, RECORD_FIGURES, in_child, make_figures
+
+    # Registered before the folder exists: a hard exit from here on removes it.
+    pending = RecordFigures(0, folder)
 
     def draw() -> None:
         for name in RECORD_FIGURES:
@@ -280,7 +284,16 @@ def start_record_figures(scn: Scenario, res: SimulationResult, out: Path
                                                 "events": events}, only=(name,))[name]
                 figure.savefig(folder / f"{name}.png", dpi=DPI)
 
-    pending.pid = in_child(draw)
+    try:
+        shutil.rmtree(folder, ignore_errors=True)
+        folder.mkdir(parents=True)
+        in_child(draw, started=lambda pid: setattr(pending, "pid", pid))
+    except OSError:  # no folder, or no process (fork: EAGAIN, ENOMEM): drawn later instead
+        pending.discard()
+        return None
+    except BaseException:
+        pending.discard()
+        raise
     return pending
 
 

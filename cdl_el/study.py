@@ -323,19 +323,23 @@ def _interrupt_flag():
     """An event the first SIGINT sets, for a loop to poll (the previous handler is back for
     a second one). A KeyboardInterrupt raised at an arbitrary point of Dask's machinery
     could be lost (in a finaliser or a callback) and the sweep would run on; a flag cannot.
-    Outside the main thread, where Python delivers no signal, the event is never set."""
+    Outside the main thread (where Python delivers no signal), or when SIGINT is ignored or
+    handled outside Python, the handler is left alone and the event never set."""
     import signal
     import threading
 
     flag = threading.Event()
-    if threading.current_thread() is not threading.main_thread():
+    previous = (signal.getsignal(signal.SIGINT)
+                if threading.current_thread() is threading.main_thread() else None)
+    if previous in (None, signal.SIG_IGN):
+        # Not the main thread, SIGINT ignored (a sweep started in the background), or a
+        # handler Python did not install: leave it as it is.
         yield flag
         return
-    previous = signal.getsignal(signal.SIGINT)
 
     def handle(signum: int, frame: object) -> None:
         flag.set()
-        signal.signal(signal.SIGINT, previous)
+        signal.signal(signal.SIGINT, previous)  # a second Ctrl-C: as before the sweep
 
     signal.signal(signal.SIGINT, handle)
     try:

@@ -109,6 +109,54 @@ def test_record_figures_are_claimed_once_from_either_end(tmp_path):
     assert not tmp_path.exists()
 
 
+def test_record_process_draws_every_figure_it_claims(tmp_path, monkeypatch):
+    """The record-figure process draws each figure nobody else claimed, byte for byte as
+    drawn after the evaluation; one the caller claimed is neither drawn by it nor reported
+    missing; its folder is gone once collected."""
+    from conftest import paper_scenario
+
+    from cdl_el.app.plots import RECORD_FIGURES, write_figures
+    from cdl_el.results import evaluate, start_record_figures
+
+    monkeypatch.setenv("CDL_EL_PROCESSES", "2")
+    scn = paper_scenario(2.0)
+    res = scn.closed_loop().run(2.0, 1e-3, 10)
+    pending = start_record_figures(scn, res, tmp_path / "run")
+    assert pending is not None
+    mine = pending.claim_last()  # the last figure, unless the process got to all first
+    into = tmp_path / "into"
+    into.mkdir()
+    drawn = () if mine is None else (mine,)
+    assert pending.collect(into, drawn) == []
+    assert not pending.folder.exists()
+    theirs = [name for name in RECORD_FIGURES if name not in drawn]
+    assert sorted(p.name for p in into.iterdir()) == sorted(f"{n}.png" for n in theirs)
+    again = tmp_path / "again"
+    write_figures(again, evaluate(scn, res, "adaptive"), processes=1, only=tuple(theirs))
+    for name in theirs:
+        assert (into / f"{name}.png").read_bytes() == (again / f"{name}.png").read_bytes()
+
+
+def test_figure_processes_leave_signals_to_the_parent_and_stop_on_a_hard_exit():
+    """A figure process ignores SIGINT (a Ctrl-C reaches the whole group: the parent
+    decides) and finishes its work; stop_children kills and reaps those still running."""
+    import os
+    import signal
+    import time
+
+    from cdl_el.app import plots
+
+    pid = plots.in_child(lambda: time.sleep(0.5))
+    os.kill(pid, signal.SIGINT)
+    assert plots.reap(pid) == 0  # exited normally, after its work
+    slow = plots.in_child(lambda: time.sleep(60))
+    started = time.perf_counter()
+    plots.stop_children()
+    assert time.perf_counter() - started < 10 and not plots._CHILDREN
+    with pytest.raises(ChildProcessError):  # reaped already
+        os.waitpid(slow, 0)
+
+
 def test_record_figures_rendered_during_the_evaluation_are_the_same(tmp_path, monkeypatch):
     """With two CPUs the figures of the records alone are rendered by a forked process while
     the run is evaluated: each PNG is byte for byte the one drawn after the evaluation, and

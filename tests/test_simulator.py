@@ -49,28 +49,30 @@ def test_true_H_equals_rnea_when_tracking_exactly():
                                                                        ddq[:, i]), atol=1e-10)
 
 
-def _options(robot: str, environment: str):
+def _options(robot: str, environment: str, agents: int = 4):
     from cdl_el.api import RunOptions
 
-    return RunOptions(duration=5.0, heterogeneity=0.3, seed=3, agents=4,
+    return RunOptions(duration=5.0, heterogeneity=0.3, seed=3, agents=agents,
                       environment=environment, robot=None if robot == "paper" else robot,
                       urdf=None if robot != "paper" else
                       config.bundled_config_path().parent.parent / "urdf" /
                       "paper_robot_1.urdf")
 
 
-@pytest.mark.parametrize("robot, environment", [("paper", "air"), ("ur5", "air"),
-                                                ("double_pendulum_continuous", "underwater")])
-def test_true_H_equals_crba_coriolis_gravity_of_each_agent(robot, environment):
+@pytest.mark.parametrize("robot, environment, agents", [
+    ("paper", "air", 4), ("paper", "air", 40), ("ur5", "air", 4),
+    ("double_pendulum_continuous", "underwater", 4)])
+def test_true_H_equals_crba_coriolis_gravity_of_each_agent(robot, environment, agents):
     """H = M(q) qr'' + C(q, q') qr' + g(q) - tau_env with qr' != q', from each agent's own
     model by CRBA, Coriolis matrix and gravity (the plant computes M qr'' + g by one RNEA
-    at rest, for every agent of a merged group at once)."""
+    at rest, for every agent of a merged group at once; 40 paper arms make two groups)."""
     import pinocchio as pin
 
     from cdl_el.api import prepare
     from cdl_el.world.plant import symmetric
 
-    scn = prepare(_options(robot, environment))
+    scn = prepare(_options(robot, environment, agents))
+    assert len(scn.plant.groups) == (2 if agents == 40 else 1)
     plant = scn.plant
     rng = np.random.default_rng(1)
     q, dq, dqr, ddqr = (rng.normal(size=(40, scn.N, scn.n)) for _ in range(4))

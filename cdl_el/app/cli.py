@@ -123,8 +123,10 @@ class _StopFlag:
     def _handle(self, signum: int, frame: object) -> None:
         if self.requested:
             results = sys.modules.get("cdl_el.results")
-            if results is not None:  # figures being rendered meanwhile, and their folder
-                results.discard_rendering()
+            # Figure processes and the record figures' folder; whatever happens, exit.
+            with contextlib.suppress(Exception):
+                if hasattr(results, "discard_rendering"):
+                    results.discard_rendering()
             if self.partial is not None:
                 shutil.rmtree(self.partial, ignore_errors=True)
             sys.stderr.write("\ncdl-el: second interrupt, exiting now\n")

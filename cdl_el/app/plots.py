@@ -21,22 +21,64 @@ if TYPE_CHECKING:
     from cdl_el.results import Evaluation
 
 
-def in_child(work: Callable[[], None]) -> int:
+#: The figure processes this process has forked and not reaped yet (:func:`stop_children`).
+_CHILDREN: set[int] = set()
+_SIGNALS = {signal.SIGINT, signal.SIGTERM}
+
+
+def in_child(work: Callable[[], None], started: Callable[[int], None] | None = None) -> int:
     """Run ``work`` (drawing figures) in a forked process and return its pid; the process
-    exits with 0 once it is done, 1 if it failed (its parent then draws what is missing)."""
-    pid = os.fork()
-    if pid == 0:  # pragma: no cover - runs in the child
-        code = 1
-        try:
-            # A Ctrl-C (sent to the whole group) and SIGTERM are the parent's to act on: it
-            # stops or removes this process (and would otherwise hear of it twice).
-            signal.signal(signal.SIGINT, signal.SIG_IGN)
-            signal.signal(signal.SIGTERM, signal.SIG_IGN)
-            work()
-            code = 0
-        finally:
-            os._exit(code)
+    exits with 0 once it is done, 1 if it failed (its parent then draws what is missing).
+
+    The process ignores SIGINT (a terminal's Ctrl-C reaches the whole group) and SIGTERM:
+    they are the parent's to act on, which reaps it (:func:`reap`) or, on a hard exit,
+    kills it (:func:`stop_children`). Both signals are blocked from before the fork until
+    the pid is known here and passed to ``started``, so that no handler of the parent's
+    runs in the child, nor in the parent before the child can be found.
+    """
+    blocked = signal.pthread_sigmask(signal.SIG_BLOCK, _SIGNALS)
+    try:
+        pid = os.fork()
+        if pid == 0:  # pragma: no cover - runs in the child
+            code = 1
+            try:
+                signal.signal(signal.SIGINT, signal.SIG_IGN)
+                signal.signal(signal.SIGTERM, signal.SIG_IGN)
+                signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
+                work()
+                code = 0
+            finally:
+                os._exit(code)
+        _CHILDREN.add(pid)
+        if started is not None:
+            started(pid)
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
     return pid
+
+
+def reap(pid: int) -> int:
+    """Wait for figure process ``pid``; its wait status (0: it wrote its figures)."""
+    status = os.waitpid(pid, 0)[1]
+    _CHILDREN.discard(pid)
+    return status
+
+
+def kill(pid: int) -> None:
+    """Kill and reap figure process ``pid`` (if it is still one of this process's)."""
+    if pid in _CHILDREN:
+        try:
+            os.kill(pid, signal.SIGKILL)
+            os.waitpid(pid, 0)
+        except OSError:
+            pass
+        _CHILDREN.discard(pid)
+
+
+def stop_children() -> None:
+    """Kill and reap every figure process not reaped yet (before a hard exit)."""
+    for pid in list(_CHILDREN):
+        kill(pid)
 
 
 #: The figures drawn from the records alone (no evaluation): rendered while the run is
@@ -79,7 +121,7 @@ def write_figures(folder: Path, ev: Evaluation, processes: int | None = None,
         for name in loads[0]:
             figures[name].savefig(paths[name], dpi=DPI)
     finally:
-        statuses = [(os.waitpid(pid, 0)[1], names) for pid, names in children]
+        statuses = [(reap(pid), names) for pid, names in children]
     for status, names in statuses:
         for name in names:
             if status != 0 or not paths[name].is_file():
