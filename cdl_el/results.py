@@ -20,7 +20,7 @@ import platform
 import shutil
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from importlib import metadata
 from pathlib import Path
 from typing import Any
@@ -186,6 +186,8 @@ class RecordFigures:
 
     pid: int  # 0 until the process is started
     folder: Path
+    #: The figures this process claimed (in the rendering process: those it claimed).
+    claimed: list[str] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         _RENDERING.add(self)
@@ -196,6 +198,7 @@ class RecordFigures:
             os.close(os.open(self.folder / f"{name}.claim", os.O_CREAT | os.O_EXCL))
         except FileExistsError:
             return False
+        self.claimed.append(name)
         return True
 
     def claim_last(self) -> str | None:
@@ -208,10 +211,10 @@ class RecordFigures:
                 return name
         return None
 
-    def collect(self, into: Path, drawn: tuple[str, ...] = ()) -> list[str]:
-        """Wait for the process and move its figures into ``into``; returns the names
-        neither it wrote (all of its own if it failed) nor are in ``drawn`` (those the
-        caller claimed and drew), for the caller to draw."""
+    def collect(self, into: Path) -> list[str]:
+        """Wait for the process and move its figures into ``into``; returns the names it
+        did not write (all of its own if it failed) and this caller did not claim (and
+        draw), for the caller to draw."""
         from cdl_el.app.plots import RECORD_FIGURES, reap
 
         status = reap(self.pid)
@@ -219,7 +222,7 @@ class RecordFigures:
         missing = []
         for name in RECORD_FIGURES:
             png = self.folder / f"{name}.png"
-            if name in drawn:
+            if name in self.claimed:
                 continue
             if status == 0 and png.is_file():
                 png.replace(into / png.name)
@@ -556,11 +559,9 @@ def write_run(out: Path, scn: Scenario, ev: Evaluation, figures: bool = True,
             else:
                 write_figures(tmp / "figures", ev, only=EVALUATION_FIGURES)
                 # Then the record figures that process has not started yet, from the last.
-                drawn: list[str] = []
                 while (name := record_figures.claim_last()) is not None:
                     write_figures(tmp / "figures", ev, processes=1, only=(name,))
-                    drawn.append(name)
-                missing = record_figures.collect(tmp / "figures", tuple(drawn))
+                missing = record_figures.collect(tmp / "figures")
                 record_figures = None
                 if missing:  # its process failed: draw them here
                     write_figures(tmp / "figures", ev, only=tuple(missing))

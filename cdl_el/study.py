@@ -460,23 +460,24 @@ def execute_sweep(base: RunOptions, grid: Mapping[str, Sequence[Any]], seeds: Se
                                      pure=False): c for c in todo}
             try:
                 pending = as_completed(list(futures))
-                stop = stack.enter_context(_interrupt_flag())
-                while not pending.is_empty():
-                    if stop.is_set():
-                        raise KeyboardInterrupt
-                    batch = pending.next_batch(block=False)
-                    if not batch:
-                        stop.wait(0.1)
-                    for future in batch:
-                        try:
-                            row = future.result()
-                        except Exception as exc:  # the task itself died (KilledWorker, ...)
-                            row = _failed_row(futures[future], "failed",
-                                              f"{type(exc).__name__}: {exc}")
-                        rows[row["case"]] = row
-                        done += 1
-                        if progress is not None:
-                            progress(done, len(cases))
+                # Only while the loop polls it: a Ctrl-C after it is a KeyboardInterrupt.
+                with _interrupt_flag() as stop:
+                    while not pending.is_empty():
+                        if stop.is_set():
+                            raise KeyboardInterrupt
+                        batch = pending.next_batch(block=False)
+                        if not batch:
+                            stop.wait(0.1)
+                        for future in batch:
+                            try:
+                                row = future.result()
+                            except Exception as exc:  # the task died (KilledWorker, ...)
+                                row = _failed_row(futures[future], "failed",
+                                                  f"{type(exc).__name__}: {exc}")
+                            rows[row["case"]] = row
+                            done += 1
+                            if progress is not None:
+                                progress(done, len(cases))
             except KeyboardInterrupt:
                 interrupted = True
                 client.cancel(list(futures))

@@ -127,7 +127,7 @@ def test_record_process_draws_every_figure_it_claims(tmp_path, monkeypatch):
     into = tmp_path / "into"
     into.mkdir()
     drawn = () if mine is None else (mine,)
-    assert pending.collect(into, drawn) == []
+    assert pending.collect(into) == []
     assert not pending.folder.exists()
     theirs = [name for name in RECORD_FIGURES if name not in drawn]
     assert sorted(p.name for p in into.iterdir()) == sorted(f"{n}.png" for n in theirs)

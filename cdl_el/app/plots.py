@@ -23,28 +23,26 @@ if TYPE_CHECKING:
 
 #: The figure processes this process has forked and not reaped yet (:func:`stop_children`).
 _CHILDREN: set[int] = set()
-_SIGNALS = {signal.SIGINT, signal.SIGTERM}
 
 
 def in_child(work: Callable[[], None], started: Callable[[int], None] | None = None) -> int:
     """Run ``work`` (drawing figures) in a forked process and return its pid; the process
     exits with 0 once it is done, 1 if it failed (its parent then draws what is missing).
 
-    The process ignores SIGINT (a terminal's Ctrl-C reaches the whole group) and SIGTERM:
-    they are the parent's to act on, which reaps it (:func:`reap`) or, on a hard exit,
-    kills it (:func:`stop_children`). Both signals are blocked from before the fork until
-    the pid is known here and passed to ``started``, so that no handler of the parent's
-    runs in the child, nor in the parent before the child can be found.
+    The process ignores SIGINT and SIGTERM: they are the parent's to act on, which reaps
+    it (:func:`reap`) or, on a hard exit, kills it (:func:`stop_children`). Both are held
+    from before the fork until the pid is known here and passed to ``started``
+    (:func:`cdl_el.simulation.shares.stop_signals_held`), so that no handler of the
+    parent's runs in the child, nor in the parent before the child can be found.
     """
-    blocked = signal.pthread_sigmask(signal.SIG_BLOCK, _SIGNALS)
-    try:
+    from cdl_el.simulation.shares import leave_stop_signals_to_parent, stop_signals_held
+
+    with stop_signals_held() as previous:
         pid = os.fork()
         if pid == 0:  # pragma: no cover - runs in the child
             code = 1
             try:
-                signal.signal(signal.SIGINT, signal.SIG_IGN)
-                signal.signal(signal.SIGTERM, signal.SIG_IGN)
-                signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
+                leave_stop_signals_to_parent(previous)
                 work()
                 code = 0
             finally:
@@ -52,8 +50,6 @@ def in_child(work: Callable[[], None], started: Callable[[int], None] | None = N
         _CHILDREN.add(pid)
         if started is not None:
             started(pid)
-    finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
     return pid
 
 

@@ -57,6 +57,28 @@ def available_processes() -> int:
         return os.cpu_count() or 1
 
 
+@contextlib.contextmanager
+def stop_signals_held():
+    """SIGINT and SIGTERM held (blocked) in this process for the block: around a fork, so
+    that neither reaches a child before it has left them to its parent
+    (:func:`leave_stop_signals_to_parent`), nor the parent before it knows the child. Yields
+    the mask to restore."""
+    previous = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+    try:
+        yield previous
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, previous)
+
+
+def leave_stop_signals_to_parent(previous: set) -> None:  # pragma: no cover - in children
+    """In a child forked under :func:`stop_signals_held`: ignore SIGINT (a terminal's Ctrl-C
+    reaches the whole group) and SIGTERM, which are the parent's to act on, then restore
+    the mask ``previous``."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    signal.pthread_sigmask(signal.SIG_SETMASK, previous)
+
+
 def split(N: int, parts: int) -> list[tuple[int, int]]:
     """N agents in ``parts`` contiguous shares whose sizes differ by at most one."""
     parts = max(1, min(parts, N))
@@ -147,9 +169,8 @@ def run_in_shares(loop: ClosedLoop, arguments: dict[str, Any], processes: int,
     children: list[tuple[int, int, tuple[int, int]]] = []
     try:
         # SIGINT (a terminal's Ctrl-C goes to the whole group) and SIGTERM are the parent's
-        # to act on: blocked across the fork, ignored by the children.
-        blocked = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
-        try:
+        # to act on: held across the fork, ignored by the children.
+        with stop_signals_held() as blocked:
             for me, share in enumerate(shares[1:], start=1):
                 read, write = os.pipe()
                 try:
@@ -163,8 +184,6 @@ def run_in_shares(loop: ClosedLoop, arguments: dict[str, Any], processes: int,
                     _child(loop, arguments, share, me, page, parent, write, blocked)
                 os.close(write)
                 children.append((pid, read, share))
-        finally:
-            signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
 
         def parent_should_stop() -> bool:
             return page.record(0, should_stop is not None and should_stop())
@@ -209,9 +228,7 @@ def _child(loop: ClosedLoop, arguments: dict[str, Any], share: tuple[int, int], 
     """Integrate ``share``, send its part through ``write``, and exit (never returns)."""
     code = 0
     try:
-        signal.signal(signal.SIGINT, signal.SIG_IGN)
-        signal.signal(signal.SIGTERM, signal.SIG_IGN)
-        signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
+        leave_stop_signals_to_parent(blocked)
 
         def should_stop() -> bool:
             return page.record(me) or os.getppid() != parent
