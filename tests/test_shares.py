@@ -98,7 +98,9 @@ def test_a_stop_leaves_records_and_weights_of_one_process_stopped_there(slow_cal
     def stop() -> bool:
         calls[0] += 1
         if slow_caller and calls[0] <= 100:
-            time.sleep(0.0005)  # the other process gets hundreds of records ahead
+            # 0.2 s over the first 100 records: the other process gets hundreds of records
+            # ahead, even on a loaded machine (0.05 s was not always enough there).
+            time.sleep(0.002)
         return calls[0] > 100
 
     scn = paper_scenario(30.0, learning={"window": [0.5, 30.0]})
