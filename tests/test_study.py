@@ -100,6 +100,10 @@ def test_failing_cases_are_rows_and_never_stop_the_others(tmp_path, capsys):
     assert len(pd.read_parquet(out / "results.parquet")) == 4
 
 
+def _sigint_default() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _wait(predicate, timeout: float) -> bool:
     end = time.monotonic() + timeout
     while time.monotonic() < end:
@@ -208,7 +212,10 @@ def test_ctrl_c_leaves_a_consistent_table(tmp_path):
     cmd = [sys.executable, "-m", "cdl_el", "sweep", "--grid",
            "controller.lambda=1,2,3,4,5,6", "--duration", "30", "--no-figures", "--out",
            str(out), "--quiet", "--workers", "2"]
-    proc = subprocess.Popen(cmd, cwd=tmp_path, stderr=subprocess.PIPE, text=True)
+    # As from a terminal: SIGINT at its default in the sweep, even when this suite runs with
+    # it ignored (a background job of a script), which the sweep would rightly leave alone.
+    proc = subprocess.Popen(cmd, cwd=tmp_path, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=_sigint_default)
     assert _wait(lambda: any((c / "case.json").exists() for c in (out / "cases").glob("*")),
                  240)
     proc.send_signal(signal.SIGINT)
@@ -222,6 +229,31 @@ def test_ctrl_c_leaves_a_consistent_table(tmp_path):
     done = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr
     assert (pd.read_csv(out / "results.csv")["status"] == "completed").all()
+
+
+def test_interrupt_flag_is_set_by_sigint_unless_sigint_is_ignored():
+    """While the sweep polls: a SIGINT sets the flag instead of raising, and the handler from
+    before is back afterwards; an ignored SIGINT (a background job of a script, as POSIX
+    shells start them) stays ignored and never sets it."""
+    from cdl_el import study
+
+    before = signal.getsignal(signal.SIGINT)
+    try:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+        with study._interrupt_flag() as stop:
+            os.kill(os.getpid(), signal.SIGINT)
+            assert stop.wait(5.0)
+            # A second Ctrl-C meets the handler from before the sweep.
+            assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        with study._interrupt_flag() as stop:
+            assert signal.getsignal(signal.SIGINT) == signal.SIG_IGN
+            os.kill(os.getpid(), signal.SIGINT)
+            assert not stop.wait(0.5)
+        assert signal.getsignal(signal.SIGINT) == signal.SIG_IGN
+    finally:
+        signal.signal(signal.SIGINT, before)
 
 
 @pytest.mark.slow
