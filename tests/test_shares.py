@@ -30,6 +30,25 @@ def _largest_difference(a: SimulationResult, b: SimulationResult) -> float:
                if getattr(a, k) is not None)
 
 
+def test_coordination_stops_every_process_at_the_record_the_furthest_reaches_next():
+    """The shared page's arithmetic, three processes' records in one: a stop asked by one
+    at its 5th record, while the others have written 7 and 6, ends every process at
+    record 8 (the next the furthest writes); a divergence found at record 4 of another
+    run stops the others there, or at their next record if they had passed it."""
+    page = shares._Coordination(3)
+    for me, count in ((1, 7), (2, 6), (0, 4)):
+        assert not any(page.record(me) for _ in range(count))
+    assert not page.record(0, stop_here=True)  # its 5th
+    assert [page.record(1)] == [True]  # its 8th
+    assert [page.record(2), page.record(2)] == [False, True]
+    assert [page.record(0), page.record(0), page.record(0)] == [False, False, True]
+    page = shares._Coordination(2)
+    assert not any(page.record(1) for _ in range(6))
+    page.stop(page.DIVERGED, 0, 4)
+    assert page.record(1)  # past record 4 already: it stops at its next
+    assert not any(page.record(0) for _ in range(3)) and page.record(0)  # at 4
+
+
 def test_split_sizes_and_the_environment_override(monkeypatch):
     """Shares are contiguous, cover every agent once and differ in size by at most one;
     CDL_EL_PROCESSES (a study worker's) overrides the CPU count."""

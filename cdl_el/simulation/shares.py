@@ -101,8 +101,12 @@ class _Coordination:
 
     def __init__(self, processes: int) -> None:
         self._page = mmap.mmap(-1, max(mmap.PAGESIZE, 8 * (2 + processes)))
-        self._cells = np.frombuffer(self._page, dtype=np.int64, count=2 + processes)
-        self._cells[:] = 0
+        # int64 cells [state, stop record, count of process 0, 1, ...]: a memoryview reads
+        # and writes them as Python ints (every record of every process goes through here;
+        # NumPy scalars cost several times more).
+        self._cells = memoryview(self._page).cast("q")[: 2 + processes]
+        self._processes = processes
+        self._counts = [0] * processes
         self._lock = multiprocessing.get_context("fork").Lock()
         self._parent = os.getpid()
 
@@ -126,16 +130,30 @@ class _Coordination:
     def record(self, me: int, stop_here: bool = False) -> bool:
         """Process ``me`` wrote a record: whether it stops now. ``stop_here``: it asks for
         the stop (its caller's should_stop)."""
+        # The usual case, at every record of every process: the lock free at once.
+        if not self._lock.acquire(False):
+            return self._record_waiting(me, stop_here)
+        try:
+            return self._count(me, stop_here)
+        finally:
+            self._lock.release()
+
+    def _record_waiting(self, me: int, stop_here: bool) -> bool:
         with self._locked() as held:
-            if held is None:
-                return True
-            counts = self._cells[2:]
-            counts[me] += 1
-            if stop_here and self._cells[0] == self.RUNNING:
-                others = [int(c) + 1 for k, c in enumerate(counts) if k != me]
-                self._cells[1] = max([int(counts[me]), *others])
-                self._cells[0] = self.STOPPED
-            return bool(self._cells[0] != self.RUNNING and counts[me] >= self._cells[1])
+            return True if held is None else self._count(me, stop_here)
+
+    def _count(self, me: int, stop_here: bool) -> bool:
+        """:meth:`record` under the lock."""
+        cells = self._cells
+        # Only process ``me`` writes its count: its own copy (made at the fork) is current.
+        mine = self._counts[me] = self._counts[me] + 1
+        cells[2 + me] = mine
+        state = cells[0]
+        if stop_here and state == self.RUNNING:
+            others = [cells[2 + k] + 1 for k in range(self._processes) if k != me]
+            cells[1] = max([mine, *others])
+            cells[0] = state = self.STOPPED
+        return state != self.RUNNING and mine >= cells[1]
 
     def stop(self, why: int, me: int, at: int) -> None:
         """Process ``me`` cannot go on (it diverged at record ``at``'s step, or failed):
@@ -146,7 +164,7 @@ class _Coordination:
             target = 0 if why == self.FAILED else at
             if self._cells[0] == self.RUNNING or target < self._cells[1]:
                 self._cells[1] = target
-            self._cells[0] = max(int(self._cells[0]), why)
+            self._cells[0] = max(self._cells[0], why)
 
 
 def run_in_shares(loop: ClosedLoop, arguments: dict[str, Any], processes: int,
@@ -230,8 +248,12 @@ def _child(loop: ClosedLoop, arguments: dict[str, Any], share: tuple[int, int], 
     try:
         leave_stop_signals_to_parent(blocked)
 
+        records = itertools.count(1)
+
         def should_stop() -> bool:
-            return page.record(me) or os.getppid() != parent
+            # An orphan stops (the parent was killed): checked every 64 records (10 ms of
+            # a paper run), as the system call costs more than the record itself.
+            return page.record(me) or (next(records) % 64 == 0 and os.getppid() != parent)
 
         res = loop.integrate(**{**arguments, "progress": None, "should_stop": should_stop,
                                 "monitor": None}, share=share)
