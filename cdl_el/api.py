@@ -35,6 +35,7 @@ if TYPE_CHECKING:
     from cdl_el.learner.learned import LearnedModel
     from cdl_el.results import Evaluation
     from cdl_el.scenario import Scenario
+    from cdl_el.simulation.closed_loop import SimulationResult
 
 #: Options that choose the arm (the CLI's --urdf, --robot, ...).
 ARM_OPTIONS = ("urdf", "robot", "agents", "heterogeneity", "seed", "chain", "environment")
@@ -254,7 +255,13 @@ def execute(options: RunOptions, scenario: Scenario | None = None, *,
         The written :class:`Run` and its :class:`~cdl_el.results.Evaluation`.
     """
     from cdl_el.learner import learned
-    from cdl_el.results import evaluate, load_learned_models, start_record_figures, write_run
+    from cdl_el.results import (
+        evaluate,
+        load_learned_models,
+        predraw_record_figures,
+        start_record_figures,
+        write_run,
+    )
 
     preparing = time.perf_counter()
     scn = prepare(options) if scenario is None else scenario
@@ -281,18 +288,35 @@ def execute(options: RunOptions, scenario: Scenario | None = None, *,
     loop = scn.closed_loop(W0=W0, adapt=(mode == "adaptive"), centers0=centers0)
     best = mode == "adaptive" and cfg["learning"]["consolidation"] == "best"
     channel = scn.channel()
-    res = loop.run(duration, sim["dt"], scn.record_every, scn.window, sim["divergence_bound"],
-                   progress=None if progress is None else (lambda t: progress(t, duration)),
-                   should_stop=should_stop, monitor=monitor, timeline=scn.timeline(channel),
-                   leakage_off_at=scn.window[0] if best else None, noise=scn.sensor_noise(),
-                   channel=channel, processes=scn.processes(),
-                   # The figures' imports while the other processes finish their arms.
-                   idle=_import_plotting if options.figures else None)
+    predrawn = None
+
+    def idle(own: SimulationResult) -> None:
+        """While the other processes finish their arms: the figures' imports, and the
+        figure of layer 1, whose records this process has for every agent."""
+        nonlocal predrawn
+        _import_plotting()
+        try:
+            predrawn = predraw_record_figures(scn, own, out)
+        except Exception:  # drawn with the others instead (where a real failure shows)
+            predrawn = None
+
+    try:
+        res = loop.run(duration, sim["dt"], scn.record_every, scn.window,
+                       sim["divergence_bound"],
+                       progress=None if progress is None else (lambda t: progress(t, duration)),
+                       should_stop=should_stop, monitor=monitor, timeline=scn.timeline(channel),
+                       leakage_off_at=scn.window[0] if best else None,
+                       noise=scn.sensor_noise(), channel=channel, processes=scn.processes(),
+                       idle=idle if options.figures else None)
+    except BaseException:
+        if predrawn is not None:
+            predrawn.discard()
+        raise
     if progress is not None and res.status != "completed":
         progress(duration, duration)  # the end, for a progress bar to close
     evaluating = time.perf_counter()
     # The figures of the records alone are rendered by another process meanwhile.
-    early = start_record_figures(scn, res, out) if options.figures else None
+    early = start_record_figures(scn, res, out, predrawn) if options.figures else None
     try:
         ev = evaluate(scn, res, mode)
     except BaseException:

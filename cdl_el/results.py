@@ -188,6 +188,10 @@ class RecordFigures:
     folder: Path
     #: The figures this process claimed (in the rendering process: those it claimed).
     claimed: list[str] = field(default_factory=list)
+    #: Those of them drawn into ``folder`` before the process started (while the other
+    #: processes finished their arms), with the records they were drawn from: collected
+    #: with the process's own.
+    predrawn: dict[str, dict[str, NDArray]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         _RENDERING.add(self)
@@ -222,6 +226,12 @@ class RecordFigures:
         missing = []
         for name in RECORD_FIGURES:
             png = self.folder / f"{name}.png"
+            if name in self.predrawn:
+                if png.is_file():
+                    png.replace(into / png.name)
+                else:
+                    missing.append(name)
+                continue
             if name in self.claimed:
                 continue
             if status == 0 and png.is_file():
@@ -230,6 +240,14 @@ class RecordFigures:
                 missing.append(name)
         self.discard()
         return missing
+
+    def unclaim(self, name: str) -> None:
+        """Give up figure ``name`` (drawn in advance from records the run's end changed):
+        the process draws it."""
+        (self.folder / f"{name}.png").unlink(missing_ok=True)
+        (self.folder / f"{name}.claim").unlink(missing_ok=True)
+        self.claimed.remove(name)
+        del self.predrawn[name]
 
     def discard(self) -> None:
         """Kill and reap the process unless it was reaped already, and remove its folder;
@@ -260,36 +278,94 @@ def discard_rendering() -> None:
         pending.discard()
 
 
-def start_record_figures(scn: Scenario, res: SimulationResult, out: Path
-                         ) -> RecordFigures | None:
+def _record_figures_folder(out: Path) -> Path:
+    return partial_path(out).with_name(partial_path(out).name + ".figures")
+
+
+def _draw_record_figure(scn: Scenario, records: dict[str, NDArray], name: str,
+                        folder: Path) -> None:
+    from cdl_el.app.plots import DPI, make_figures
+
+    transient, events = figure_context(scn)
+    figure = make_figures(records, {"summary": {"transient": transient}, "events": events},
+                          only=(name,))[name]
+    figure.savefig(folder / f"{name}.png", dpi=DPI)
+
+
+#: The record figure drawn from layer 1 alone, which every process integrates for the
+#: whole network: drawn in advance by a process that has finished its arms
+#: (:func:`predraw_record_figures`).
+LAYER_1_FIGURE = "estimator_errors"
+
+
+def predraw_record_figures(scn: Scenario, own: SimulationResult, out: Path
+                           ) -> RecordFigures | None:
+    """While the other processes finish their arms, draw the record figure of layer 1
+    (:data:`LAYER_1_FIGURE`) from this process's own result ``own`` (its layer 1 is the
+    whole network's) into the record figures' folder, claimed; :func:`start_record_figures`
+    takes it over (and gives it up if the run's end changed those records). None when the
+    record figures will not be rendered apart (one CPU, fewer than two records) or the
+    folder cannot be made."""
+    from cdl_el.simulation.shares import available_processes
+
+    if available_processes() < 2 or len(own.t) < 2:
+        return None
+    folder = _record_figures_folder(out)
+    pending = RecordFigures(0, folder)  # registered first: a hard exit removes the folder
+    try:
+        shutil.rmtree(folder, ignore_errors=True)
+        folder.mkdir(parents=True)
+        layer_1 = {"t": own.t.copy(), "chi_error": own.chi_error.copy(),
+                   "A_error": own.A_error.copy()}
+        if pending.claim(LAYER_1_FIGURE):
+            # (q for the network's size only: the other processes' arms are not in it.)
+            _draw_record_figure(scn, {**layer_1, "q": own.q}, LAYER_1_FIGURE, folder)
+            pending.predrawn[LAYER_1_FIGURE] = layer_1
+    except OSError:
+        pending.discard()
+        return None
+    except BaseException:
+        pending.discard()
+        raise
+    return pending
+
+
+def start_record_figures(scn: Scenario, res: SimulationResult, out: Path,
+                         pending: RecordFigures | None = None) -> RecordFigures | None:
     """Start rendering the figures drawn from the records alone (tracking, joints, weights,
     estimator: :data:`cdl_el.app.plots.RECORD_FIGURES`) in a forked process, while this one
-    evaluates the run; :func:`write_run` collects them. None (the figures are then drawn
-    with the others) on one CPU or for a run without two records."""
+    evaluates the run; :func:`write_run` collects them. ``pending``: those drawn in advance
+    (:func:`predraw_record_figures`), kept where the run's records are those they were
+    drawn from. None (the figures are then drawn with the others) on one CPU or for a run
+    without two records."""
     from cdl_el.simulation.shares import available_processes
 
     if available_processes() < 2 or len(res.t) < 2:
+        if pending is not None:
+            pending.discard()
         return None
-    folder = partial_path(out).with_name(partial_path(out).name + ".figures")
+    folder = _record_figures_folder(out)
     q_leader = scn.leader.reference(_leader_states(scn.leader, res.t))[0]
-    transient, events = figure_context(scn)
     records = {"t": res.t, "q": res.q, "q_leader": q_leader, "W_norm": res.W_norm,
                "chi_error": res.chi_error, "A_error": res.A_error}
-    from cdl_el.app.plots import DPI, RECORD_FIGURES, in_child, make_figures
+    from cdl_el.app.plots import RECORD_FIGURES, in_child
 
-    # Registered before the folder exists: a hard exit from here on removes it.
-    pending = RecordFigures(0, folder)
+    if pending is not None:
+        for name, drawn_from in list(pending.predrawn.items()):
+            if not all(np.array_equal(v, records[k]) for k, v in drawn_from.items()):
+                pending.unclaim(name)  # a stop or a divergence elsewhere cut the records
 
     def draw() -> None:
         for name in RECORD_FIGURES:
             if pending.claim(name):
-                figure = make_figures(records, {"summary": {"transient": transient},
-                                                "events": events}, only=(name,))[name]
-                figure.savefig(folder / f"{name}.png", dpi=DPI)
+                _draw_record_figure(scn, records, name, folder)
 
     try:
-        shutil.rmtree(folder, ignore_errors=True)
-        folder.mkdir(parents=True)
+        if pending is None:
+            # Registered before the folder exists: a hard exit from here on removes it.
+            pending = RecordFigures(0, folder)
+            shutil.rmtree(folder, ignore_errors=True)
+            folder.mkdir(parents=True)
         in_child(draw, started=lambda pid: setattr(pending, "pid", pid))
     except OSError:  # no folder, or no process (fork: EAGAIN, ENOMEM): drawn later instead
         pending.discard()

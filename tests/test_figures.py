@@ -109,6 +109,51 @@ def test_record_figures_are_claimed_once_from_either_end(tmp_path):
     assert not tmp_path.exists()
 
 
+@pytest.mark.parametrize("cut", [False, True])
+def test_layer_1_figure_drawn_in_advance_is_the_one_of_the_final_records(tmp_path,
+                                                                        monkeypatch, cut):
+    """The estimator figure drawn while the other processes finish their arms (from the
+    caller's own result, whose layer 1 is the whole network's) is kept when the run's
+    records are those it was drawn from, and given up (the record process draws it) when
+    the run's end changed them, e.g. a divergence elsewhere cut the records: either way
+    the collected PNG is byte for byte the one drawn after the evaluation."""
+    from dataclasses import replace
+
+    from conftest import paper_scenario
+
+    from cdl_el.app.plots import RECORD_FIGURES, write_figures
+    from cdl_el.results import (
+        LAYER_1_FIGURE,
+        evaluate,
+        predraw_record_figures,
+        start_record_figures,
+    )
+
+    monkeypatch.setenv("CDL_EL_PROCESSES", "2")
+    scn = paper_scenario(2.0)
+    res = scn.closed_loop().run(2.0, 1e-3, 10)
+    own = res
+    if cut:  # what the caller had before the run's end cut it at 3/4 of its records
+        keep = 3 * len(res.t) // 4
+        res = replace(res, **{k: getattr(res, k)[:keep] for k in (
+            "t", "q", "dq", "tau", "e", "r", "H_nn", "dqr", "ddqr", "xhat1", "chi_error",
+            "A_error", "W_norm")})
+    early = predraw_record_figures(scn, own, tmp_path / "run")
+    assert early is not None and LAYER_1_FIGURE in early.predrawn
+    assert (early.folder / f"{LAYER_1_FIGURE}.png").is_file()
+    pending = start_record_figures(scn, res, tmp_path / "run", early)
+    assert pending is early and (LAYER_1_FIGURE in pending.predrawn) == (not cut)
+    into = tmp_path / "into"
+    into.mkdir()
+    assert pending.collect(into) == []
+    assert not pending.folder.exists()
+    assert sorted(p.name for p in into.iterdir()) == sorted(f"{n}.png" for n in RECORD_FIGURES)
+    again = tmp_path / "again"
+    write_figures(again, evaluate(scn, res, "adaptive"), processes=1, only=RECORD_FIGURES)
+    for name in RECORD_FIGURES:
+        assert (into / f"{name}.png").read_bytes() == (again / f"{name}.png").read_bytes(), name
+
+
 def test_record_process_draws_every_figure_it_claims(tmp_path, monkeypatch):
     """The record-figure process draws each figure nobody else claimed, byte for byte as
     drawn after the evaluation; one the caller claimed is neither drawn by it nor reported
@@ -159,12 +204,23 @@ def test_figure_processes_leave_signals_to_the_parent_and_stop_on_a_hard_exit():
 
 def test_record_figures_rendered_during_the_evaluation_are_the_same(tmp_path, monkeypatch):
     """With two CPUs the figures of the records alone are rendered by a forked process while
-    the run is evaluated: each PNG is byte for byte the one drawn after the evaluation, and
-    no staging folder is left behind."""
+    the run is evaluated (that of layer 1 even before, while the other process finished its
+    arms): each PNG is byte for byte the one drawn after the evaluation, and no staging
+    folder is left behind."""
+    from cdl_el import results
     from cdl_el.app.plots import RECORD_FIGURES, write_figures
 
     monkeypatch.setenv("CDL_EL_PROCESSES", "2")
+    predrawn = []  # the layer 1 figure, drawn while the other process finished its arms
+    original = results.predraw_record_figures
+
+    def predraw(*args):
+        predrawn.append(original(*args))
+        return predrawn[-1]
+
+    monkeypatch.setattr(results, "predraw_record_figures", predraw)
     run = cdl_el.run(duration=3.0, out=tmp_path / "run")
+    assert len(predrawn) == 1 and list(predrawn[0].predrawn) == [results.LAYER_1_FIGURE]
     again = write_figures(tmp_path / "again", run._evaluation, processes=1)
     assert {p.name for p in again} == {p.name for p in (run.path / "figures").iterdir()}
     for name in RECORD_FIGURES:

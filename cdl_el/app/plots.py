@@ -256,8 +256,10 @@ def make_figures(tr: dict[str, np.ndarray], metrics: dict,
         return only is None or name in only
 
     # Fig. 3: tracking error per agent, linear and log.
-    err = np.linalg.norm(tr["q"] - tr["q_leader"][:, None, :], axis=2)
-    worst_tracking = int(np.argmax(err[-1]))
+    worst_tracking = None
+    if wanted("fig3_tracking_error") or wanted("fig4_joint_tracking"):
+        err = np.linalg.norm(tr["q"] - tr["q_leader"][:, None, :], axis=2)
+        worst_tracking = int(np.argmax(err[-1]))
     if wanted("fig3_tracking_error"):
         fig, axes = subplots(1, 2, 13, 4.2)
         agents(axes[0, 0], err[every], "")
@@ -276,7 +278,8 @@ def make_figures(tr: dict[str, np.ndarray], metrics: dict,
 
     def per_joint(name: str, key: str, label: str, ylabel, title, reference=None,
                   worst=None) -> None:
-        """One panel per joint of signal ``tr[key]`` for every agent (and a reference)."""
+        """One panel per joint of signal ``tr[key]`` for every agent (and the signal
+        ``tr[reference]``)."""
         if not wanted(name):
             return
         fig, axes = subplots(rows, cols, 4.6 * cols + 2.0, 2.9 * rows)
@@ -284,7 +287,7 @@ def make_figures(tr: dict[str, np.ndarray], metrics: dict,
             ax = axes.flat[j]
             agents(ax, tr[key][every, :, j], label, worst=worst)
             if reference is not None:
-                ax.plot(td, reference[every, j], color="k", lw=1.2, ls=(0, (1, 1)),
+                ax.plot(td, tr[reference][every, j], color="k", lw=1.2, ls=(0, (1, 1)),
                         label="leader $x_{01}$" if j == 0 else None)
             ax.set(xlabel="time [s]", ylabel=ylabel(j), title=title(j))
             time_axis(ax)
@@ -295,7 +298,7 @@ def make_figures(tr: dict[str, np.ndarray], metrics: dict,
 
     # Fig. 4: each joint against the leader's reference, the whole run.
     per_joint("fig4_joint_tracking", "q", " $q_i$", lambda j: f"joint {j + 1} [rad]",
-              lambda j: f"joint {j + 1} and the leader's reference", tr["q_leader"],
+              lambda j: f"joint {j + 1} and the leader's reference", "q_leader",
               worst=worst_tracking)
     # Fig. 5: NN weight convergence (norm of each joint's weight vector).
     per_joint("fig5_weight_convergence", "W_norm", "",

@@ -152,7 +152,7 @@ class ClosedLoop:
         noise: SensorNoise | None = None,
         channel: Channel | None = None,
         processes: int = 1,
-        idle: Callable[[], None] | None = None,
+        idle: Callable[[SimulationResult], None] | None = None,
     ) -> SimulationResult:
         """Integrate for ``duration`` seconds; see :class:`SimulationResult`.
 
@@ -185,7 +185,10 @@ class ClosedLoop:
                 the processes never exchange anything until the end. Not with a
                 ``monitor``, which needs every arm at every record.
             idle: With several processes, called once the caller's process has integrated
-                its share, while the others finish theirs (e.g. imports the next step needs).
+                its share, while the others finish theirs (e.g. imports the next step
+                needs), with the caller's own result: its records of layer 1 (``t``,
+                ``chi_error``, ``A_error``) are already the whole network's, those of the
+                arms its share's only.
         """
         arguments = {"duration": duration, "dt": dt, "record_every": record_every, "window": window,
                "divergence_bound": divergence_bound, "progress": progress,

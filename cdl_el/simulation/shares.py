@@ -168,10 +168,11 @@ class _Coordination:
 
 
 def run_in_shares(loop: ClosedLoop, arguments: dict[str, Any], processes: int,
-                  idle: Callable[[], None] | None = None) -> SimulationResult:
+                  idle: Callable[[SimulationResult], None] | None = None) -> SimulationResult:
     """:meth:`ClosedLoop.run` (``arguments``: its arguments up to ``channel``, by name)
     with the agents split over ``processes`` processes; ``idle`` runs in this process once
-    its own share is done (a stop asked after that lets the others finish)."""
+    its own share is done, with this process's result (a stop asked after that lets the
+    others finish)."""
     # The parent takes the first share, a smallest one: it finishes first and spends the
     # wait on ``idle`` (a stop asked after that lets the others finish, a fraction of a
     # second for shares that differ by one agent).
@@ -212,7 +213,7 @@ def run_in_shares(loop: ClosedLoop, arguments: dict[str, Any], processes: int,
             page.stop(page.DIVERGED, 0, len(own.t) + 1)
         parts = [(shares[0], _share_of(own, shares[0]))]
         if idle is not None and own.status == "completed":
-            idle()
+            idle(own)
         while children:
             pid, read, share = children[0]
             with os.fdopen(read, "rb") as pipe:
