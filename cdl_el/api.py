@@ -308,15 +308,15 @@ def execute(options: RunOptions, scenario: Scenario | None = None, *,
                        leakage_off_at=scn.window[0] if best else None,
                        noise=scn.sensor_noise(), channel=channel, processes=scn.processes(),
                        idle=idle if options.figures else None)
+        if progress is not None and res.status != "completed":
+            progress(duration, duration)  # the end, for a progress bar to close
+        evaluating = time.perf_counter()
+        # The figures of the records alone are rendered by another process meanwhile.
+        early = start_record_figures(scn, res, out, predrawn) if options.figures else None
     except BaseException:
-        if predrawn is not None:
+        if predrawn is not None:  # (discarding twice is harmless)
             predrawn.discard()
         raise
-    if progress is not None and res.status != "completed":
-        progress(duration, duration)  # the end, for a progress bar to close
-    evaluating = time.perf_counter()
-    # The figures of the records alone are rendered by another process meanwhile.
-    early = start_record_figures(scn, res, out, predrawn) if options.figures else None
     try:
         ev = evaluate(scn, res, mode)
     except BaseException:

@@ -189,9 +189,9 @@ class RecordFigures:
     #: The figures this process claimed (in the rendering process: those it claimed).
     claimed: list[str] = field(default_factory=list)
     #: Those of them drawn into ``folder`` before the process started (while the other
-    #: processes finished their arms), with the records they were drawn from: collected
-    #: with the process's own.
-    predrawn: dict[str, dict[str, NDArray]] = field(default_factory=dict)
+    #: processes finished their arms), with the number of records they were drawn from:
+    #: collected with the process's own.
+    predrawn: dict[str, int] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         _RENDERING.add(self)
@@ -243,7 +243,7 @@ class RecordFigures:
 
     def unclaim(self, name: str) -> None:
         """Give up figure ``name`` (drawn in advance from records the run's end changed):
-        the process draws it."""
+        whoever claims it next (the process, or the caller from the last) draws it."""
         (self.folder / f"{name}.png").unlink(missing_ok=True)
         (self.folder / f"{name}.claim").unlink(missing_ok=True)
         self.claimed.remove(name)
@@ -315,12 +315,11 @@ def predraw_record_figures(scn: Scenario, own: SimulationResult, out: Path
     try:
         shutil.rmtree(folder, ignore_errors=True)
         folder.mkdir(parents=True)
-        layer_1 = {"t": own.t.copy(), "chi_error": own.chi_error.copy(),
-                   "A_error": own.A_error.copy()}
         if pending.claim(LAYER_1_FIGURE):
             # (q for the network's size only: the other processes' arms are not in it.)
-            _draw_record_figure(scn, {**layer_1, "q": own.q}, LAYER_1_FIGURE, folder)
-            pending.predrawn[LAYER_1_FIGURE] = layer_1
+            _draw_record_figure(scn, {"t": own.t, "q": own.q, "chi_error": own.chi_error,
+                                      "A_error": own.A_error}, LAYER_1_FIGURE, folder)
+            pending.predrawn[LAYER_1_FIGURE] = len(own.t)
     except OSError:
         pending.discard()
         return None
@@ -344,34 +343,37 @@ def start_record_figures(scn: Scenario, res: SimulationResult, out: Path,
         if pending is not None:
             pending.discard()
         return None
-    folder = _record_figures_folder(out)
-    q_leader = scn.leader.reference(_leader_states(scn.leader, res.t))[0]
-    records = {"t": res.t, "q": res.q, "q_leader": q_leader, "W_norm": res.W_norm,
-               "chi_error": res.chi_error, "A_error": res.A_error}
-    from cdl_el.app.plots import RECORD_FIGURES, in_child
-
-    if pending is not None:
-        for name, drawn_from in list(pending.predrawn.items()):
-            if not all(np.array_equal(v, records[k]) for k, v in drawn_from.items()):
-                pending.unclaim(name)  # a stop or a divergence elsewhere cut the records
-
-    def draw() -> None:
-        for name in RECORD_FIGURES:
-            if pending.claim(name):
-                _draw_record_figure(scn, records, name, folder)
-
     try:
+        folder = _record_figures_folder(out)
+        q_leader = scn.leader.reference(_leader_states(scn.leader, res.t))[0]
+        records = {"t": res.t, "q": res.q, "q_leader": q_leader, "W_norm": res.W_norm,
+                   "chi_error": res.chi_error, "A_error": res.A_error}
+        from cdl_el.app.plots import RECORD_FIGURES, in_child
+
         if pending is None:
             # Registered before the folder exists: a hard exit from here on removes it.
             pending = RecordFigures(0, folder)
             shutil.rmtree(folder, ignore_errors=True)
             folder.mkdir(parents=True)
+        for name, drawn_from in list(pending.predrawn.items()):
+            # The run's layer 1 is the caller's own (shares.py), cut to the records every
+            # process has: the figure stands unless a stop or a divergence cut them.
+            if drawn_from != len(res.t):
+                pending.unclaim(name)
+
+        def draw() -> None:
+            for name in RECORD_FIGURES:
+                if pending.claim(name):
+                    _draw_record_figure(scn, records, name, folder)
+
         in_child(draw, started=lambda pid: setattr(pending, "pid", pid))
     except OSError:  # no folder, or no process (fork: EAGAIN, ENOMEM): drawn later instead
-        pending.discard()
+        if pending is not None:
+            pending.discard()
         return None
     except BaseException:
-        pending.discard()
+        if pending is not None:
+            pending.discard()
         raise
     return pending
 

@@ -114,9 +114,9 @@ def test_layer_1_figure_drawn_in_advance_is_the_one_of_the_final_records(tmp_pat
                                                                         monkeypatch, cut):
     """The estimator figure drawn while the other processes finish their arms (from the
     caller's own result, whose layer 1 is the whole network's) is kept when the run's
-    records are those it was drawn from, and given up (the record process draws it) when
-    the run's end changed them, e.g. a divergence elsewhere cut the records: either way
-    the collected PNG is byte for byte the one drawn after the evaluation."""
+    records are those it was drawn from, and given up (drawn again by whoever claims it
+    next) when the run's end changed them, e.g. a divergence elsewhere cut the records:
+    either way the collected PNG is byte for byte the one drawn after the evaluation."""
     from dataclasses import replace
 
     from conftest import paper_scenario

@@ -49,6 +49,26 @@ def test_coordination_stops_every_process_at_the_record_the_furthest_reaches_nex
     assert not any(page.record(0) for _ in range(3)) and page.record(0)  # at 4
 
 
+def test_simulation_time_leaves_out_the_work_done_while_waiting():
+    """``idle`` (the caller's next work, while the other processes finish their arms) runs
+    once, with the caller's own result, and its time is not the simulation's: a 2 s sleep
+    there leaves the reported wall time well below the elapsed time."""
+    import time
+
+    scn = paper_scenario(1.0)
+    seen = []
+
+    def idle(own: SimulationResult) -> None:
+        seen.append(len(own.t))
+        time.sleep(2.0)
+
+    started = time.perf_counter()
+    res = _run(scn, 2, idle=idle)
+    elapsed = time.perf_counter() - started
+    assert res.extra["processes"] == 2 and seen == [len(res.t)]
+    assert 0.0 < res.wall_time < elapsed - 1.5
+
+
 def test_split_sizes_and_the_environment_override(monkeypatch):
     """Shares are contiguous, cover every agent once and differ in size by at most one;
     CDL_EL_PROCESSES (a study worker's) overrides the CPU count."""

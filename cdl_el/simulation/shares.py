@@ -95,6 +95,9 @@ class _Coordination:
     process reaches (so that one has not passed it yet), and no process runs past it. A
     divergence (found at a record's step, that record not written) stops the others at that
     step too, unless one had already passed it.
+
+    Each process ``me`` is one process, forked before its first record: it keeps its own
+    count, and only it writes that count's cell.
     """
 
     RUNNING, STOPPED, DIVERGED, FAILED = 0, 1, 2, 3
@@ -209,6 +212,7 @@ def run_in_shares(loop: ClosedLoop, arguments: dict[str, Any], processes: int,
 
         started = time.perf_counter()
         own = loop.integrate(**{**arguments, "should_stop": parent_should_stop}, share=shares[0])
+        finished, reading = [time.perf_counter()], 0.0
         if own.status == "diverged":
             page.stop(page.DIVERGED, 0, len(own.t) + 1)
         parts = [(shares[0], _share_of(own, shares[0]))]
@@ -220,6 +224,7 @@ def run_in_shares(loop: ClosedLoop, arguments: dict[str, Any], processes: int,
                 data = pipe.read()
             _, status = os.waitpid(pid, 0)
             children.pop(0)
+            loading = time.perf_counter()
             try:
                 result = pickle.loads(data)
             except Exception:  # a truncated result: the child was killed
@@ -228,8 +233,12 @@ def run_in_shares(loop: ClosedLoop, arguments: dict[str, Any], processes: int,
                                    f"{status}: killed, e.g. out of memory?)"}
             if "error" in result:
                 raise RuntimeError(result["error"])
+            reading += time.perf_counter() - loading
+            finished.append(result["finished"])
             parts.append((share, result))
-        wall = time.perf_counter() - started
+        # Until the last share was integrated, and its reading back: ``idle``'s own work
+        # (the next step's, e.g. a figure) is not the simulation's.
+        wall = max(finished) - started + reading
     finally:
         for pid, read, _ in children:  # the parent failed: the children must not outlive it
             with contextlib.suppress(OSError):
@@ -249,18 +258,26 @@ def _child(loop: ClosedLoop, arguments: dict[str, Any], share: tuple[int, int], 
     try:
         leave_stop_signals_to_parent(blocked)
 
-        records = itertools.count(1)
+        checked = [time.monotonic()]
 
         def should_stop() -> bool:
-            # An orphan stops (the parent was killed): checked every 64 records (10 ms of
-            # a paper run), as the system call costs more than the record itself.
-            return page.record(me) or (next(records) % 64 == 0 and os.getppid() != parent)
+            # An orphan stops (the parent was killed): checked every 0.1 s, as the system
+            # call costs more than the record itself.
+            if page.record(me):
+                return True
+            now = time.monotonic()
+            if now - checked[0] < 0.1:
+                return False
+            checked[0] = now
+            return os.getppid() != parent
 
         res = loop.integrate(**{**arguments, "progress": None, "should_stop": should_stop,
                                 "monitor": None}, share=share)
         if res.status == "diverged":
             page.stop(page.DIVERGED, me, len(res.t) + 1)
-        payload = pickle.dumps(_share_of(res, share), protocol=pickle.HIGHEST_PROTOCOL)
+        part = _share_of(res, share)
+        part["finished"] = time.perf_counter()  # (system-wide: comparable in the parent)
+        payload = pickle.dumps(part, protocol=pickle.HIGHEST_PROTOCOL)
     except BaseException:
         page.stop(page.FAILED, me, 0)
         payload = pickle.dumps({"error": traceback.format_exc()})
