@@ -320,32 +320,35 @@ def run_case(case: Case) -> dict[str, Any]:
 
 @contextlib.contextmanager
 def _interrupt_flag():
-    """An event the first SIGINT sets, for a loop to poll (the previous handler is back for
-    a second one). A KeyboardInterrupt raised at an arbitrary point of Dask's machinery
-    could be lost (in a finaliser or a callback) and the sweep would run on; a flag cannot.
-    Outside the main thread (where Python delivers no signal), or when SIGINT is ignored or
-    handled outside Python, the handler is left alone and the event never set."""
+    """An event the first SIGINT or SIGTERM sets, for a loop to poll (the handlers from
+    before are back for a second one), as ``cdl-el run`` treats both. A KeyboardInterrupt
+    raised at an arbitrary point of Dask's machinery could be lost (in a finaliser or a
+    callback) and the sweep would run on; a flag cannot. Outside the main thread (where
+    Python delivers no signal) nothing is installed; a signal ignored (SIGINT in a
+    background job of a script) or handled outside Python is left as it is."""
     import signal
     import threading
 
     flag = threading.Event()
-    previous = (signal.getsignal(signal.SIGINT)
-                if threading.current_thread() is threading.main_thread() else None)
-    if previous in (None, signal.SIG_IGN):
-        # Not the main thread, SIGINT ignored (a sweep started in the background), or a
-        # handler Python did not install: leave it as it is.
-        yield flag
-        return
+    previous = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            handler = signal.getsignal(sig)
+            if handler not in (None, signal.SIG_IGN):
+                previous[sig] = handler
 
     def handle(signum: int, frame: object) -> None:
         flag.set()
-        signal.signal(signal.SIGINT, previous)  # a second Ctrl-C: as before the sweep
+        for sig, handler in previous.items():  # a second one: as before the sweep
+            signal.signal(sig, handler)
 
-    signal.signal(signal.SIGINT, handle)
+    for sig in previous:
+        signal.signal(sig, handle)
     try:
         yield flag
     finally:
-        signal.signal(signal.SIGINT, previous)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
 
 
 @contextlib.contextmanager

@@ -231,29 +231,32 @@ def test_ctrl_c_leaves_a_consistent_table(tmp_path):
     assert (pd.read_csv(out / "results.csv")["status"] == "completed").all()
 
 
-def test_interrupt_flag_is_set_by_sigint_unless_sigint_is_ignored():
-    """While the sweep polls: a SIGINT sets the flag instead of raising, and the handler from
-    before is back afterwards; an ignored SIGINT (a background job of a script, as POSIX
-    shells start them) stays ignored and never sets it."""
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
+def test_interrupt_flag_is_set_by_a_stop_signal_unless_it_is_ignored(signum):
+    """While the sweep polls: a SIGINT or SIGTERM sets the flag instead of raising or
+    ending the process, and the handler from before is back afterwards; an ignored one (as
+    POSIX shells start a script's background jobs with SIGINT) stays ignored and never
+    sets it."""
     from cdl_el import study
 
-    before = signal.getsignal(signal.SIGINT)
+    before = signal.getsignal(signum)
+    default = signal.default_int_handler if signum == signal.SIGINT else signal.SIG_DFL
     try:
-        signal.signal(signal.SIGINT, signal.default_int_handler)
+        signal.signal(signum, default)
         with study._interrupt_flag() as stop:
-            os.kill(os.getpid(), signal.SIGINT)
+            os.kill(os.getpid(), signum)
             assert stop.wait(5.0)
-            # A second Ctrl-C meets the handler from before the sweep.
-            assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
-        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
-        signal.signal(signal.SIGINT, signal.SIG_IGN)
+            # A second one meets the handler from before the sweep.
+            assert signal.getsignal(signum) == default
+        assert signal.getsignal(signum) == default
+        signal.signal(signum, signal.SIG_IGN)
         with study._interrupt_flag() as stop:
-            assert signal.getsignal(signal.SIGINT) == signal.SIG_IGN
-            os.kill(os.getpid(), signal.SIGINT)
+            assert signal.getsignal(signum) == signal.SIG_IGN
+            os.kill(os.getpid(), signum)
             assert not stop.wait(0.5)
-        assert signal.getsignal(signal.SIGINT) == signal.SIG_IGN
+        assert signal.getsignal(signum) == signal.SIG_IGN
     finally:
-        signal.signal(signal.SIGINT, before)
+        signal.signal(signum, before)
 
 
 @pytest.mark.slow
