@@ -278,8 +278,27 @@ def discard_rendering() -> None:
         pending.discard()
 
 
-def _record_figures_folder(out: Path) -> Path:
-    return partial_path(out).with_name(partial_path(out).name + ".figures")
+def _renders_record_figures_apart(res: SimulationResult) -> bool:
+    """Whether the record figures of a run with these records are rendered apart (by a
+    forked process, while the run is evaluated): with two CPUs and two records."""
+    from cdl_el.simulation.shares import available_processes
+
+    return available_processes() >= 2 and len(res.t) >= 2
+
+
+def _stage_record_figures(out: Path) -> RecordFigures:
+    """The record figures of run ``out``, registered (a hard exit from here on removes
+    their folder), with a fresh, empty folder; an OSError if it cannot be made, with
+    nothing left behind."""
+    pending = RecordFigures(0, partial_path(out).with_name(partial_path(out).name
+                                                           + ".figures"))
+    try:
+        shutil.rmtree(pending.folder, ignore_errors=True)
+        pending.folder.mkdir(parents=True)
+    except BaseException:
+        pending.discard()
+        raise
+    return pending
 
 
 def _draw_record_figure(scn: Scenario, records: dict[str, NDArray], name: str,
@@ -306,23 +325,19 @@ def predraw_record_figures(scn: Scenario, own: SimulationResult, out: Path
     takes it over (and gives it up if the run's end changed those records). None when the
     record figures will not be rendered apart (one CPU, fewer than two records) or the
     folder cannot be made."""
-    from cdl_el.simulation.shares import available_processes
-
-    if available_processes() < 2 or len(own.t) < 2:
+    if not _renders_record_figures_apart(own):
         return None
-    folder = _record_figures_folder(out)
-    pending = RecordFigures(0, folder)  # registered first: a hard exit removes the folder
     try:
-        shutil.rmtree(folder, ignore_errors=True)
-        folder.mkdir(parents=True)
+        pending = _stage_record_figures(out)
+    except OSError:
+        return None
+    try:
         if pending.claim(LAYER_1_FIGURE):
             # (q for the network's size only: the other processes' arms are not in it.)
             _draw_record_figure(scn, {"t": own.t, "q": own.q, "chi_error": own.chi_error,
-                                      "A_error": own.A_error}, LAYER_1_FIGURE, folder)
+                                      "A_error": own.A_error}, LAYER_1_FIGURE,
+                                pending.folder)
             pending.predrawn[LAYER_1_FIGURE] = len(own.t)
-    except OSError:
-        pending.discard()
-        return None
     except BaseException:
         pending.discard()
         raise
@@ -337,24 +352,18 @@ def start_record_figures(scn: Scenario, res: SimulationResult, out: Path,
     (:func:`predraw_record_figures`), kept where the run's records are those they were
     drawn from. None (the figures are then drawn with the others) on one CPU or for a run
     without two records."""
-    from cdl_el.simulation.shares import available_processes
-
-    if available_processes() < 2 or len(res.t) < 2:
+    if not _renders_record_figures_apart(res):
         if pending is not None:
             pending.discard()
         return None
     try:
-        folder = _record_figures_folder(out)
         q_leader = scn.leader.reference(_leader_states(scn.leader, res.t))[0]
         records = {"t": res.t, "q": res.q, "q_leader": q_leader, "W_norm": res.W_norm,
                    "chi_error": res.chi_error, "A_error": res.A_error}
         from cdl_el.app.plots import RECORD_FIGURES, in_child
 
         if pending is None:
-            # Registered before the folder exists: a hard exit from here on removes it.
-            pending = RecordFigures(0, folder)
-            shutil.rmtree(folder, ignore_errors=True)
-            folder.mkdir(parents=True)
+            pending = _stage_record_figures(out)
         for name, drawn_from in list(pending.predrawn.items()):
             # The run's layer 1 is the caller's own (shares.py), cut to the records every
             # process has: the figure stands unless a stop or a divergence cut them.
@@ -364,7 +373,7 @@ def start_record_figures(scn: Scenario, res: SimulationResult, out: Path,
         def draw() -> None:
             for name in RECORD_FIGURES:
                 if pending.claim(name):
-                    _draw_record_figure(scn, records, name, folder)
+                    _draw_record_figure(scn, records, name, pending.folder)
 
         in_child(draw, started=lambda pid: setattr(pending, "pid", pid))
     except OSError:  # no folder, or no process (fork: EAGAIN, ENOMEM): drawn later instead

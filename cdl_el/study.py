@@ -463,7 +463,7 @@ def execute_sweep(base: RunOptions, grid: Mapping[str, Sequence[Any]], seeds: Se
                                      pure=False): c for c in todo}
             try:
                 pending = as_completed(list(futures))
-                # Only while the loop polls it: a Ctrl-C after it is a KeyboardInterrupt.
+                # Only while the loop polls it: a signal after it acts as before the sweep.
                 with _interrupt_flag() as stop:
                     while not pending.is_empty():
                         if stop.is_set():
