@@ -113,7 +113,8 @@ def dot(a, b, P):
 
 @njit(cache=True)
 def network_features(q, dq, kind, grid, inv_eta2, centers, active, cutoff2, S):
-    """S(Z_i) for every agent: the full lattice (kind 0) or trajectory centres (kind 1)."""
+    """S(Z_i) for every agent: the full lattice (kind 0) or trajectory centres (kind 1),
+    ``centers`` (N, 2n, Pmax) holding each agent's centres as columns."""
     z = np.empty(2 * q.shape[1])
     for i in range(q.shape[0]):
         agent_features(i, q, dq, kind, grid, inv_eta2, centers, active, cutoff2, S, z)

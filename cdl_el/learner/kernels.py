@@ -55,8 +55,9 @@ LEADER_ROWS = 2 * LEADER_BLOCK + 1
 #   G          -Gamma_j r per stage (4, N, n); rk: rk4_weight_coefficients per joint (n, 4, 6)
 #   tau, e, r, y, dxhat, d2xhat   per-agent signals of the last stage; z: per-agent scratch
 #   par        float scalars (P_*); K (n,), A0 (m, m), chi (leader states, rows of m)
-#   grid, inv_eta2, inv_scale2, centers   the network; in_w (and in_ptr, in_src, active in
-#              iw) the graph's CSR in-edges and the active neurons per agent
+#   grid, inv_eta2, inv_scale2, centers   the network (a trajectory network's centres as
+#              columns, (N, m, Pmax), the layout its feature loops read); in_w (and in_ptr,
+#              in_src, active in iw) the graph's CSR in-edges and the active neurons per agent
 #   W_sum      the running sum of What over the learning window; rec_*: the records
 #   held, held_A   per in-edge e, the last message delivered (sampled messages, SPEC 8);
 #              held_s: the held values at the stage; held_k: their RK4 stage derivatives
@@ -295,7 +296,7 @@ def _agent(fw, iw, stage, step, kout, i):
                     prod *= dot(gt[d], g[d], nodes)
                 D[t] = prod
     else:
-        centers = _at(fw, iw[I_FOFF + F_CENT], (N, iw[I_PMAX], m))
+        centers = _at(fw, iw[I_FOFF + F_CENT], (N, m, iw[I_PMAX]))
         agent_features(i, q, dq, 1, grid, inv_eta2, centers, active, par[P_CUTOFF2],
                        S_all[stage], z)
         S = S_all[stage, i]
@@ -395,9 +396,9 @@ def rk4_weight_coefficients(h: float, lam: float) -> NDArray:
 
 
 @njit(cache=True)
-def _first_bad_agent(x, N, n, P, bound) -> int:
+def _first_bad_agent(x, N, n, P, active, bound) -> int:
     """The first agent (1-based) whose state is non-finite or has |q|, |q'| > bound; 0 if
-    none."""
+    none. Only the ``active`` weight slots of each agent are read: the others are 0."""
     odq, och, oA, oW = state_offsets(N, n)
     m = 2 * n
     for i in range(N):
@@ -411,9 +412,11 @@ def _first_bad_agent(x, N, n, P, bound) -> int:
         for k in range(oA + i * m * m, oA + (i + 1) * m * m):
             if not np.isfinite(x[k]):
                 return i + 1
-        for k in range(oW + i * n * P, oW + (i + 1) * n * P):
-            if not np.isfinite(x[k]):
-                return i + 1
+        for j in range(n):
+            row = oW + (i * n + j) * P
+            for k in range(row, row + active[i]):
+                if not np.isfinite(x[k]):
+                    return i + 1
     return 0
 
 
@@ -429,7 +432,11 @@ def _record(fw, iw, step) -> bool:
     x = _f(fw, iw, F_X)
     ox = iw[I_FOFF + F_X]
     _, _, oA, oW = state_offsets(N, n)
-    bad = _first_bad_agent(x, N, n, P, par[P_BOUND])
+    # Weight slots beyond an agent's active neurons stay 0 (no feature reaches them): the
+    # checks, norms and window sums read the active ones only (a trajectory network's
+    # Pmax slots may be mostly empty).
+    active = _i(iw, J_ACT)
+    bad = _first_bad_agent(x, N, n, P, active, par[P_BOUND])
     if bad:
         iw[I_BAD_AGENT] = bad
         return False
@@ -489,7 +496,7 @@ def _record(fw, iw, step) -> bool:
             rddqr[i, j] = dv - lam * (dq[i, j] - dxhat[i, j])
             rxh[i, j] = chihat[i, j]
             s = 0.0
-            for p in range(P):
+            for p in range(active[i]):
                 s += W[i, j, p] * W[i, j, p]
             rwn[i, j] = np.sqrt(s)
         s = 0.0
@@ -504,8 +511,11 @@ def _record(fw, iw, step) -> bool:
     t = step * par[P_H]
     if par[P_WIN_LO] - 1e-9 <= t <= par[P_WIN_HI] + 1e-9:
         W_sum = _f(fw, iw, F_WSUM)
-        for k in range(W_sum.size):
-            W_sum[k] += x[oW + k]
+        for i in range(N):
+            for j in range(n):
+                row = (i * n + j) * P
+                for p in range(row, row + active[i]):
+                    W_sum[p] += x[oW + p]
         iw[I_N_WIN] += 1
     iw[I_K_REC] = kr + 1
     return True
@@ -602,7 +612,7 @@ def stage_kernel(fw, iw, acc, stage, step) -> int:
             # Centres go where the controller sees the arm (its measured Z).
             _measure(fw, iw, F_X)
             om, m = iw[I_FOFF + F_MEAS], 2 * n
-            centers = _at(fw, iw[I_FOFF + F_CENT], (N, iw[I_PMAX], m))
+            centers = _at(fw, iw[I_FOFF + F_CENT], (N, m, iw[I_PMAX]))
             allocate_centres(_at(fw, om, (N, n)), _at(fw, om + lo, (N, n)), centers,
                              _i(iw, J_ACT), _f(fw, iw, F_ISCALE), _f(fw, iw, F_PAR)[P_SPACING2],
                              _f(fw, iw, F_Z)[:m])
@@ -726,7 +736,8 @@ def build_workspace(x0: NDArray, N: int, n: int, P: int, *, h: float, gains, net
     floats: dict = dict(sizes)
     floats.update({
         "x": x0, "par": par, "A0": A0, "grid": grid, "inv_eta2": net.inv_eta2,
-        "inv_scale2": inv_scale2, "centers": centers, "in_w": graph.in_weight,
+        "inv_scale2": inv_scale2, "centers": centers.transpose(0, 2, 1),
+        "in_w": graph.in_weight,
         "rk": weight_tables(h, g.Gamma, g.sigma, adapt, n),
         "K": np.broadcast_to(np.asarray(g.K, dtype=float), (n,)),
         "Gam": np.broadcast_to(np.asarray(g.Gamma, dtype=float), (n,)),

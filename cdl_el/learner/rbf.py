@@ -18,7 +18,8 @@ This module is part of the learner: it never sees the plant.
 from __future__ import annotations
 
 import numpy as np
-from numba import njit, uint64
+from numba import int64, njit, types, uint64
+from numba.extending import intrinsic
 from numpy.typing import ArrayLike, NDArray
 
 from cdl_el.errors import ConfigError
@@ -135,22 +136,70 @@ class LatticeRBF:
         return out
 
 
+@intrinsic
+def _float_from_bits(typingctx, bits):
+    """The float64 whose IEEE 754 bit pattern is the int64 ``bits`` (a register move)."""
+    sig = types.float64(types.int64)
+
+    def codegen(context, builder, signature, args):
+        return builder.bitcast(args[0], context.get_value_type(types.float64))
+
+    return sig, codegen
+
+
+# Cody-Waite split of ln 2 (fdlibm's): LN2_HI has 32 trailing zero bits, so k LN2_HI is exact
+# for every k the reduction meets, and r keeps its full precision.
+_LN2_HI = 6.93147180369123816490e-01
+_LN2_LO = 1.90821492927058770002e-10
+_INV_LN2 = 1.44269504088896338700e00
+#: Largest a for which :func:`exp_neg` is not 0: e^-708 = 3.3e-308 is about the smallest
+#: normal float64.
+EXP_NEG_MAX = 708.0
+
+
 @njit(cache=True, inline="always")
-def trajectory_features(z, centers, active, inv_eta2, cutoff2, out):
+def exp_neg(a):
+    """e^-a for a <= EXP_NEG_MAX, within about one ulp; 0 beyond.
+
+    e^-a = 2^k e^r with k = round(-a / ln 2), so |r| <= ln(2) / 2; e^r is its Taylor
+    polynomial of degree 13 (truncation error < 4.3e-18, far below an ulp) and 2^k is built
+    from its bit pattern. Unlike a call of libm's exp, a loop of these compiles to SIMD
+    instructions: no call, no branch (about 2.4x faster per feature here).
+    """
+    x = -min(a, EXP_NEG_MAX)
+    k = np.floor(x * _INV_LN2 + 0.5)
+    r = (x - k * _LN2_HI) - k * _LN2_LO
+    e_r = 1.0 + r * (1.0 + r * (1.0 / 2 + r * (1.0 / 6 + r * (1.0 / 24 + r * (
+        1.0 / 120 + r * (1.0 / 720 + r * (1.0 / 5040 + r * (1.0 / 40320 + r * (
+            1.0 / 362880 + r * (1.0 / 3628800 + r * (1.0 / 39916800 + r * (
+                1.0 / 479001600 + r * (1.0 / 6227020800)))))))))))))
+    # 2^k for -1022 <= k <= 0: biased exponent k + 1023 in bits 52-62, zero mantissa.
+    return 0.0 if a > EXP_NEG_MAX else e_r * _float_from_bits((int64(k) + 1023) << 52)
+
+
+@njit(cache=True, inline="always")
+def trajectory_features(z, centers_t, active, inv_eta2, cutoff2, out):
     """S_k(z) for the first ``active`` centres, truncated: 0 where the exponent > cutoff2.
 
-    Truncation changes every feature by less than exp(-cutoff2). The distance sum stops
-    early once it passes the cutoff, so far centres cost a few flops.
+    ``centers_t`` holds the centres as columns, (dim, >= active). Truncation changes every
+    feature by less than exp(-cutoff2). The exponents are summed one coordinate at a time
+    over all centres and then exponentiated by :func:`exp_neg`: both loops run over
+    contiguous memory in SIMD registers. (A loop centre by centre that stops once the sum
+    passes the cutoff cannot: it was 3x slower on a 7-DOF arm's 264 centres, all of them
+    within the cutoff.)
     """
-    dim = centers.shape[1]
+    dim = centers_t.shape[0]
     for p in range(active):
-        acc = 0.0
-        for d in range(dim):
-            u = z[d] - centers[p, d]
-            acc += u * u * inv_eta2[d]
-            if acc > cutoff2:
-                break
-        out[p] = np.exp(-acc) if acc <= cutoff2 else 0.0
+        out[p] = 0.0
+    for d in range(dim):
+        zd, w = z[d], inv_eta2[d]
+        c = centers_t[d]
+        for p in range(active):
+            u = zd - c[p]
+            out[p] += u * u * w
+    for p in range(active):
+        a = out[p]
+        out[p] = exp_neg(a) if a <= cutoff2 else 0.0
 
 
 @njit(cache=True, inline="always")
@@ -164,20 +213,21 @@ def agent_input(i, q, dq, z):
 
 
 @njit(cache=True)
-def allocate_centres(q, dq, centers, active, inv_scale2, spacing2, z):
+def allocate_centres(q, dq, centers_t, active, inv_scale2, spacing2, z):
     """Add z_i = (q_i, dq_i) as a new centre of agent i when no centre of i lies within
-    ``spacing`` (in scaled units). Newest centres are searched first: the orbit returns
-    to where it was, so a near centre is usually found after a few comparisons.
-    ``z`` is a (2n,) scratch buffer."""
+    ``spacing`` (in scaled units). ``centers_t`` (N, 2n, pmax) holds each agent's centres
+    as columns (the layout :func:`trajectory_features` reads). Newest centres are searched
+    first: the orbit returns to where it was, so a near centre is usually found after a
+    few comparisons. ``z`` is a (2n,) scratch buffer."""
     N, n = q.shape
-    pmax = centers.shape[1]
+    pmax = centers_t.shape[2]
     for i in range(N):
         agent_input(i, q, dq, z)
         near = False
         for p in range(active[i] - 1, -1, -1):
             acc = 0.0
             for d in range(2 * n):
-                u = z[d] - centers[i, p, d]
+                u = z[d] - centers_t[i, d, p]
                 acc += u * u * inv_scale2[d]
                 if acc > spacing2:
                     break
@@ -185,7 +235,8 @@ def allocate_centres(q, dq, centers, active, inv_scale2, spacing2, z):
                 near = True
                 break
         if not near and active[i] < pmax:
-            centers[i, active[i]] = z
+            for d in range(2 * n):
+                centers_t[i, d, active[i]] = z[d]
             active[i] += 1
 
 
@@ -264,6 +315,6 @@ class TrajectoryRBF:
         """S(z) over ``centers`` (default: the initial centres), truncated at the cutoff."""
         c = self.initial_centers if centers is None else np.asarray(centers, dtype=float)
         out = np.zeros(len(c))
-        trajectory_features(np.ascontiguousarray(z, dtype=float), np.ascontiguousarray(c),
+        trajectory_features(np.ascontiguousarray(z, dtype=float), np.ascontiguousarray(c.T),
                             len(c), self.inv_eta2, self.cutoff**2, out)
         return out

@@ -351,7 +351,7 @@ class ClosedLoop:
         W_view = self._view(x, 4)
         W_sum = fv["W_sum"].reshape(N, n, P)
         active = iv["active"]
-        centers = fv["centers"].reshape(self.centers.shape)
+        centers = fv["centers"].reshape(N, m, -1).transpose(0, 2, 1)  # stored as columns
         return SimulationResult(
             t=np.arange(k_rec) * (record_every * dt), **recs,
             chi_error=fv["rec_chi_error"].reshape(n_rec, N)[:k_rec].copy(),
