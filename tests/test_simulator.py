@@ -120,6 +120,53 @@ def test_inverse_dynamics_all_equals_each_agents_rnea(robot, environment):
     assert np.abs(got[:, 0] - got[:, 1]).max() > 1e-3
 
 
+_UNALIGNED_CONTINUOUS = """<robot name="tilted"><link name="base"/>
+<link name="l1"><inertial><mass value="2"/><origin xyz="0.1 0 0.3"/>
+<inertia ixx="0.02" iyy="0.03" izz="0.01" ixy="0.001" ixz="0" iyz="0.002"/></inertial></link>
+<link name="l2"><inertial><mass value="1"/><origin xyz="0 0.2 0.1"/>
+<inertia ixx="0.01" iyy="0.01" izz="0.02" ixy="0" ixz="0.001" iyz="0"/></inertial></link>
+<joint name="j1" type="continuous"><parent link="base"/><child link="l1"/>
+<origin xyz="0 0 0.1"/><axis xyz="0 0.6 0.8"/></joint>
+<joint name="j2" type="revolute"><parent link="l1"/><child link="l2"/><origin xyz="0 0 0.5"/>
+<axis xyz="1 0 0"/><limit lower="-2" upper="2" effort="50" velocity="3"/></joint></robot>"""
+
+
+@pytest.mark.parametrize("arm", ["kinova", "double_pendulum_continuous", "unaligned"])
+def test_merged_models_take_continuous_joints_as_angles(arm, tmp_path):
+    """A merged model holds each continuous joint as a revolute joint of the same axis
+    (q = the angle, nq = nv, so the hot loop's ABA needs no pin.integrate), and its q'' and
+    RNEA equal those of each agent's own URDF model, which takes (cos, sin), at angles far
+    beyond +-pi: for example-robot-data's Kinova and continuous double pendulum, and a URDF
+    written here whose continuous joint turns about an unaligned axis."""
+    import pinocchio as pin
+
+    from cdl_el.api import RunOptions, prepare
+
+    if arm == "unaligned":
+        urdf = tmp_path / "tilted.urdf"
+        urdf.write_text(_UNALIGNED_CONTINUOUS)
+        options = RunOptions(urdf=urdf, agents=3, heterogeneity=0.2, duration=1.0,
+                             figures=False)
+    else:
+        options = RunOptions(robot=arm, agents=3, heterogeneity=0.2, duration=1.0,
+                             figures=False)
+    plant = prepare(options).plant
+    assert any(m.nq != m.nv for m in plant.models)  # the agents' own models: (cos, sin)
+    assert all(g[2].nq == g[2].nv for g in plant.groups)
+    rng = np.random.default_rng(5)
+    N, n = plant.N, plant.n
+    for _ in range(20):
+        q, dq, tau, ddq = (rng.uniform(-7.0, 7.0, (N, n)) for _ in range(4))
+        got = plant.acceleration(q.ravel(), dq.ravel(), tau.ravel()).reshape(N, n)
+        np.testing.assert_allclose(got, plant.acceleration_per_agent(q, dq, tau), rtol=1e-11,
+                                   atol=1e-11 * np.abs(got).max())
+        (_, _, merged, data, _), = plant.groups
+        rnea = pin.rnea(merged, data, q.ravel(), dq.ravel(), ddq.ravel()).reshape(N, n)
+        for i, model in enumerate(plant.models):
+            want = pin.rnea(model, model.createData(), plant._config(i, q[i]), dq[i], ddq[i])
+            np.testing.assert_allclose(rnea[i], want, rtol=1e-11, atol=1e-11 * np.abs(want).max())
+
+
 @pytest.mark.parametrize("variant", ["estimator_derivative", "xhat2"])
 def test_record_layout_and_reference_derivatives(variant):
     """Records at 100 Hz; recorded qr' and qr'' are consistent (finite differences), for

@@ -67,6 +67,47 @@ def _prefixed(model: pin.Model, prefix: str) -> pin.Model:
     return model
 
 
+#: Continuous joints (unbounded revolute, q = (cos, sin)) and the revolute joint of the same
+#: axis each becomes in a merged model.
+_REVOLUTE_OF_UNBOUNDED = {"JointModelRUBX": pin.JointModelRX, "JointModelRUBY": pin.JointModelRY,
+                          "JointModelRUBZ": pin.JointModelRZ}
+
+
+def revolute_coordinates(model: pin.Model) -> pin.Model:
+    """``model`` with every continuous joint as a revolute joint of the same axis and no
+    position limit: the same dynamics in the joint angle theta, with q = theta instead of
+    (cos theta, sin theta), so nq = nv.
+
+    The merged models serve the dynamics only, and the controller's coordinate is the angle:
+    their ABA calls then need no conversion of q first (``pin.integrate`` and a
+    concatenation cost a third of a 6-DOF arm's ABA). Joints other than continuous ones,
+    placements, inertias, armature and gravity are kept; frames are not (nothing looks them
+    up in a merged model). A model without continuous joints, or with another joint whose
+    configuration is not its angle, is returned as it is.
+    """
+    if model.nq == model.nv:
+        return model
+    out = pin.Model()
+    out.name = model.name
+    for j in range(1, model.njoints):
+        joint = model.joints[j]
+        kind = joint.shortname()
+        if kind in _REVOLUTE_OF_UNBOUNDED:
+            joint = _REVOLUTE_OF_UNBOUNDED[kind]()
+        elif kind == "JointModelRevoluteUnboundedUnaligned":
+            # Its binding hides the axis: it is the angular part of the motion subspace.
+            data = joint.createData()
+            joint.calc(data, np.array([1.0, 0.0]))
+            joint = pin.JointModelRevoluteUnaligned(np.asarray(data.S).reshape(6)[3:].copy())
+        index = out.addJoint(model.parents[j], joint, model.jointPlacements[j], model.names[j])
+        out.appendBodyToJoint(index, model.inertias[j], pin.SE3.Identity())
+    if out.nq != out.nv:
+        return model  # another joint with nq != nv: the merged model keeps pin.integrate
+    out.armature = model.armature.copy()
+    out.gravity = model.gravity
+    return out
+
+
 def symmetric(M: NDArray) -> NDArray:
     """The full mass matrix from CRBA's output, which fills only the upper triangle
     (a single (nv, nv) matrix or a stack of them)."""
@@ -116,9 +157,6 @@ class Plant:
                        else None)
         self.torque_limit = (None if torque_limit is None else np.ascontiguousarray(
             np.broadcast_to(np.asarray(torque_limit, dtype=float), (self.N, self.n))))
-        # Continuous joints: the controller's coordinate is the angle; Pinocchio wants
-        # (cos, sin). integrate(neutral, theta) maps one to the other for every joint type.
-        self.continuous = any(g[2].nq != g[2].nv for g in self.groups)
 
     def _tip_joint(self, agent: int) -> int:
         """The agent's tip joint in its own model: the deepest movable joint, whose child is
@@ -138,8 +176,9 @@ class Plant:
             # q'' does not depend on which agents share its model (bit for bit).
             merged = pin.Model()
             for i in range(a, b):
-                merged = pin.appendModel(merged, _prefixed(self.models[i], f"agent{i + 1}/"),
-                                         0, pin.SE3.Identity())
+                arm = revolute_coordinates(self.models[i])
+                merged = pin.appendModel(merged, _prefixed(arm, f"agent{i + 1}/"), 0,
+                                         pin.SE3.Identity())
             if self.environment.preset == "space":  # appendModel keeps the URDF's gravity
                 merged.gravity = pin.Motion.Zero()
             for i in range(a, b):
