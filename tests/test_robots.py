@@ -58,8 +58,9 @@ def test_locked_fingers_are_fixed_at_their_value():
 
 @pytest.mark.parametrize("name", ["double_pendulum_continuous", "kinova"])
 def test_continuous_joints_enter_as_angles(name):
-    """For nq != nv, the plant maps angles to (cos, sin): ABA on angles equals ABA on the
-    configuration Pinocchio builds from them, per agent and merged."""
+    """For nq != nv, the plant takes angles: ABA on angles equals ABA on the configuration
+    (cos, sin) Pinocchio builds from them, per agent and in the merged models (which hold
+    the continuous joints as revolute ones)."""
     robot = load_robot(name)
     assert robot.has_continuous_joints
     plant = Plant([robot, robot])

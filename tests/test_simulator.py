@@ -167,6 +167,51 @@ def test_merged_models_take_continuous_joints_as_angles(arm, tmp_path):
             np.testing.assert_allclose(rnea[i], want, rtol=1e-11, atol=1e-11 * np.abs(want).max())
 
 
+def test_merged_models_keep_each_arms_armature_and_gravity():
+    """Rotor armature set on each agent's own model (different per agent) reaches the merged
+    model (appendModel alone drops it): merged q'' equals each agent's ABA, in air and in
+    space (g = 0)."""
+    import pinocchio as pin
+
+    from cdl_el.world.environment import Environment
+    from cdl_el.world.plant import Plant
+    from cdl_el.world.robots import load_robot
+
+    base = load_robot("kinova")
+    robots = []
+    for k in (1, 2):
+        model = pin.Model(base.model)
+        model.armature = np.linspace(0.1, 0.5, model.nv) * k
+        robots.append(dataclasses.replace(base, model=model))
+    rng = np.random.default_rng(8)
+    for environment in (Environment(), Environment(preset="space")):
+        plant = Plant(robots, environment=environment)
+        assert all(g[2].nq == g[2].nv for g in plant.groups)
+        q, dq, tau = (rng.uniform(-2.0, 2.0, (2, plant.n)) for _ in range(3))
+        got = plant.acceleration(q.ravel(), dq.ravel(), tau.ravel()).reshape(2, plant.n)
+        np.testing.assert_allclose(got, plant.acceleration_per_agent(q, dq, tau), rtol=1e-11,
+                                   atol=1e-11 * np.abs(got).max())
+
+
+def test_weights_beyond_an_agents_neurons_are_refused():
+    """Initial weights for slots that have no centre would never be read: a ValueError."""
+    from cdl_el.learner.rbf import TrajectoryRBF
+    from cdl_el.simulation.closed_loop import ClosedLoop
+
+    scn = paper(1.0)
+    net = TrajectoryRBF(4, scale=0.8, max_neurons=50)
+    W0 = np.zeros((scn.N, 50, 2))
+    W0[0, 3] = 1.0
+    centres = [np.zeros((3, 4))] * scn.N
+    with pytest.raises(ValueError, match="agent 1: W0 has non-zero weights beyond its 3"):
+        ClosedLoop(scn.plant, scn.leader, scn.graph, net, scn.gains, scn.q0, scn.dq0, W0=W0,
+                   centers0=centres)
+    W0[0, 3] = 0.0
+    W0[0, 2] = 1.0  # within the agent's centres: accepted
+    ClosedLoop(scn.plant, scn.leader, scn.graph, net, scn.gains, scn.q0, scn.dq0, W0=W0,
+               centers0=centres)
+
+
 @pytest.mark.parametrize("variant", ["estimator_derivative", "xhat2"])
 def test_record_layout_and_reference_derivatives(variant):
     """Records at 100 Hz; recorded qr' and qr'' are consistent (finite differences), for

@@ -221,6 +221,8 @@ def _measure(fw, iw, field):
         meas[k] = src[k] + noise[k]
 
 
+# Only "reassoc" (never fastmath=True): with "nsz" too, LLVM may fold exp_neg's Cody-Waite
+# reduction, which the features inline here, and lose 200 ulp (tests/test_rbf.py).
 @njit(cache=True, fastmath={"reassoc"}, inline="always")
 def _agent(fw, iw, stage, step, kout, i):
     """Layer 1 and layer 2 of agent i at the stage state xs: writes its rows of kout

@@ -159,7 +159,9 @@ EXP_NEG_MAX = 708.0
 
 @njit(cache=True, inline="always")
 def exp_neg(a):
-    """e^-a for a <= EXP_NEG_MAX, within about one ulp; 0 beyond.
+    """e^-a for 0 <= a <= EXP_NEG_MAX, within one ulp (NumPy's exp as the reference); 0
+    beyond, NaN for NaN. (Negative a below -709 would overflow the exponent's bits; the
+    features' exponents are sums of squares.)
 
     e^-a = 2^k e^r with k = round(-a / ln 2), so |r| <= ln(2) / 2; e^r is its Taylor
     polynomial of degree 13 (truncation error < 4.3e-18, far below an ulp) and 2^k is built

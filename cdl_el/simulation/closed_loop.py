@@ -81,7 +81,8 @@ class ClosedLoop:
             centres allocated along each agent's own path.
         gains: Design parameters.
         q0, dq0: (N, n) initial joint positions [rad] and velocities [rad/s].
-        W0: (N, P, n) initial weights (default zeros), in the saved-model layout.
+        W0: (N, P, n) initial weights (default zeros), in the saved-model layout; for a
+            trajectory network non-zero only in the rows of the agent's ``centers0``.
         centers0: For a trajectory network, (N, P0, 2n) initial centres per agent (reuse).
         chihat0: (N, 2n) initial estimator states (default zeros, as in the paper).
         adapt: Integrate the weights (False freezes W0: reuse or PD baseline).
@@ -129,6 +130,12 @@ class ClosedLoop:
         if W0 is not None:
             for i, w in enumerate(W0):
                 w = np.asarray(w, dtype=float)
+                # The kernels read an agent's first `active` weight slots only (the others
+                # stay 0): a weight of a neuron without a centre would be silently unused.
+                if np.any(w[self.active[i]:]):
+                    raise ValueError(f"agent {i + 1}: W0 has non-zero weights beyond its "
+                                     f"{self.active[i]} neurons; pass their centres as "
+                                     "centers0")
                 self._view(self.x0, 4)[i, :, : w.shape[0]] = w.T
 
     def _view(self, x: NDArray, block: int) -> NDArray:

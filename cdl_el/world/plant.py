@@ -81,9 +81,9 @@ def revolute_coordinates(model: pin.Model) -> pin.Model:
     The merged models serve the dynamics only, and the controller's coordinate is the angle:
     their ABA calls then need no conversion of q first (``pin.integrate`` and a
     concatenation cost a third of a 6-DOF arm's ABA). Joints other than continuous ones,
-    placements, inertias, armature and gravity are kept; frames are not (nothing looks them
-    up in a merged model). A model without continuous joints, or with another joint whose
-    configuration is not its angle, is returned as it is.
+    joint names, placements, inertias, armature and gravity are kept; frames and limits are
+    not (nothing reads them from a merged model). A model without continuous joints, or
+    with another joint whose configuration is not its angle, is returned as it is.
     """
     if model.nq == model.nv:
         return model
@@ -100,7 +100,7 @@ def revolute_coordinates(model: pin.Model) -> pin.Model:
             joint.calc(data, np.array([1.0, 0.0]))
             joint = pin.JointModelRevoluteUnaligned(np.asarray(data.S).reshape(6)[3:].copy())
         index = out.addJoint(model.parents[j], joint, model.jointPlacements[j], model.names[j])
-        out.appendBodyToJoint(index, model.inertias[j], pin.SE3.Identity())
+        out.inertias[index] = model.inertias[j]
     if out.nq != out.nv:
         return model  # another joint with nq != nv: the merged model keeps pin.integrate
     out.armature = model.armature.copy()
@@ -179,8 +179,10 @@ class Plant:
                 arm = revolute_coordinates(self.models[i])
                 merged = pin.appendModel(merged, _prefixed(arm, f"agent{i + 1}/"), 0,
                                          pin.SE3.Identity())
-            if self.environment.preset == "space":  # appendModel keeps the URDF's gravity
-                merged.gravity = pin.Motion.Zero()
+            # appendModel leaves Pinocchio's defaults (standard gravity, no armature): take
+            # them from the agents' own models (gravity zero in space).
+            merged.gravity = self.models[a].gravity
+            merged.armature = np.concatenate([self.models[i].armature for i in range(a, b)])
             for i in range(a, b):
                 self._in_merged[i].append((merged, merged.getJointId(
                     f"agent{i + 1}/" + self.models[i].names[self._tips[i]])))
