@@ -618,14 +618,19 @@ def stage_kernel(fw, iw, acc, stage, step) -> int:
             allocate_centres(_at(fw, om, (N, n)), _at(fw, om + lo, (N, n)), centers,
                              _i(iw, J_ACT), _f(fw, iw, F_ISCALE), _f(fw, iw, F_PAR)[P_SPACING2],
                              _f(fw, iw, F_Z)[:m])
-        _rhs(fw, iw, 0, step, F_K3, F_K0)
-        if step % iw[I_REC_EVERY] == 0 and iw[I_K_REC] < iw[I_N_REC]:
-            return RECORDED if _record(fw, iw, step) else DIVERGED
-        return STEPPED
-    kprev = _f(fw, iw, F_K0 + stage - 1)
-    for k in range(acc.size):
-        kprev[own + k] = acc[k]
-    _rhs(fw, iw, stage, step, F_K0 + stage - 1, F_K0 + stage)
+        kprev_id = F_K3
+    else:
+        kprev_id = F_K0 + stage - 1
+        kprev = _f(fw, iw, kprev_id)
+        for k in range(acc.size):
+            kprev[own + k] = acc[k]
+    # One call site: LLVM inlines _rhs (layers 1 and 2 of every agent) wherever it is called,
+    # and a second call site for stage 0 compiled all of it twice: 29 % more machine code
+    # and 45 % more compile time (36 s against 25 s on a slow machine), for the same
+    # arithmetic, bit for bit.
+    _rhs(fw, iw, stage, step, kprev_id, F_K0 + stage)
+    if stage == 0 and step % iw[I_REC_EVERY] == 0 and iw[I_K_REC] < iw[I_N_REC]:
+        return RECORDED if _record(fw, iw, step) else DIVERGED
     return STEPPED
 
 
