@@ -232,9 +232,10 @@ def validated_config(options: RunOptions) -> dict[str, Any]:
 def prepare(options: RunOptions) -> Scenario:
     """The validated scenario of ``options`` (config, CLI options, arm, reuse), every
     default and "auto" value resolved; nothing is run or written."""
+    config = validated_config(options)  # before the heavy imports: bad input fails fast
     from cdl_el.scenario import build
 
-    return build(validated_config(options))
+    return build(config)
 
 
 def execute(options: RunOptions, scenario: Scenario | None = None, *,

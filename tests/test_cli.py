@@ -104,6 +104,31 @@ def test_bad_input_is_one_line_exit_2_no_run_dir(tmp_path, args, phrase):
     assert not out.exists() and not list(tmp_path.glob("run*"))
 
 
+_HEAVY = ("pinocchio", "numba", "scipy", "matplotlib")
+_REFUSED_BEFORE_IMPORTS = """
+import sys
+from cdl_el.app.cli import main
+code = main(sys.argv[1:])
+print(code, [m for m in {heavy!r} if m in sys.modules])
+"""
+
+
+@pytest.mark.parametrize("args", [
+    ["--set", "controller.lamda=3"],
+    ["nonexistent.toml"],
+    ["--reuse", "no/such/run"],
+    ["--out", "."],  # exists already
+])
+def test_config_errors_are_answered_before_the_heavy_imports(tmp_path, args):
+    """A misspelled key, a missing config or run, an existing --out: exit 2 before
+    Pinocchio, numba, SciPy or Matplotlib are imported (a fraction of a second, not the
+    seconds a run's start-up takes)."""
+    proc = subprocess.run([sys.executable, "-c", _REFUSED_BEFORE_IMPORTS.format(heavy=_HEAVY),
+                           *args, "--duration", "1", "--quiet"], capture_output=True,
+                          text=True, cwd=tmp_path)
+    assert proc.stdout.split(maxsplit=1) == ["2", "[]\n"], (proc.stdout, proc.stderr)
+
+
 def test_malformed_urdf(tmp_path):
     """A URDF that is not XML is refused with the file named."""
     bad = tmp_path / "bad.urdf"
@@ -208,3 +233,13 @@ def test_help_lists_exit_codes_scenarios_and_defaults(capsys):
     assert "paper_2dof" in capsys.readouterr().out
     assert main(["--robot", "ur5", "--agents", "0", "--quiet"]) == 2
     assert "option '--agents': must be >= 1" in capsys.readouterr().err
+
+
+def test_a_reader_that_closes_the_output_early_is_not_an_error():
+    """``cdl-el robots | head``: the reader closes the pipe before the table is written;
+    exit 141 (as SIGPIPE would end a C tool), nothing on stderr."""
+    proc = subprocess.Popen([sys.executable, "-m", "cdl_el", "robots"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    proc.stdout.close()  # long before the interpreter has started, let alone written
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 141 and err == b"", err

@@ -32,9 +32,11 @@ EXIT_CODES = """exit codes:
   2    bad input (config, robots, graph, leader, reuse, an existing --out): one line
   3    the simulation diverged (what was computed is kept)
   4    the run completed but does not track (metrics.tolerance after metrics.transient)
-  130  interrupted (a consistent partial run is kept)"""
+  130  interrupted (a consistent partial run is kept)
+  141  the output's reader closed it first (cdl-el robots | head), as SIGPIPE would"""
 
 EXIT_OK, EXIT_INPUT, EXIT_DIVERGED, EXIT_NOT_CONVERGED, EXIT_INTERRUPTED = 0, 2, 3, 4, 130
+EXIT_PIPE_CLOSED = 141
 
 
 def _case_arguments(p: argparse.ArgumentParser, out_help: str) -> None:
@@ -158,17 +160,21 @@ def run(args: argparse.Namespace) -> int:
     optional live view, the summary and the exit code."""
     from dataclasses import replace
 
-    from cdl_el.api import console_progress, default_out, execute, prepare
-    from cdl_el.results import partial_path
+    from cdl_el.api import console_progress, default_out, execute, validated_config
 
     entered = time.perf_counter()
     options = options_from(args)
-    scn = prepare(options)
-    prepared = time.perf_counter() - entered
-    out = options.out if options.out is not None else default_out(
-        scn.config["scenario"]["name"])
+    # The config and --out first: bad input is answered in a fraction of a second, before
+    # the heavy imports (Pinocchio, numba, SciPy) and the arms' design.
+    cfg = validated_config(options)
+    out = options.out if options.out is not None else default_out(cfg["scenario"]["name"])
     if out.exists():
         raise ConfigError("--out", f"'{out}' already exists; choose another directory")
+    from cdl_el.results import partial_path
+    from cdl_el.scenario import build
+
+    scn = build(cfg)
+    prepared = time.perf_counter() - entered
     monitor, server = _live_view(scn) if args.view else (None, None)
     with _StopFlag(partial=partial_path(out)) as stop:
         try:
@@ -517,6 +523,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise
         sys.stderr.write(f"cdl-el: error: {exc}\n")
         return exc.exit_code
+    except BrokenPipeError:
+        # The reader closed our output (cdl-el robots | head): nothing is wrong, and nothing
+        # is left to say. Output goes nowhere from here, so that the exit's flush is quiet.
+        with contextlib.suppress(OSError, ValueError):
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return EXIT_PIPE_CLOSED
     except OSError as exc:
         if debug:
             raise
