@@ -21,9 +21,10 @@ def test_too_weak_arm_is_not_converged(tmp_path, capsys):
     """UR5s with gains too weak to hold the arm up: exit 4, status not_converged in
     metrics.json, one stderr line naming the agent, the joint and a cause; the run is kept."""
     out = tmp_path / "run"
-    code = main(["--robot", "ur5", "--agents", "2", "--duration", "60", "--set",
-                 "controller.K=0.02", "--set", "controller.Gamma=0.01", "--out", str(out),
-                 "--quiet", "--no-figures"])
+    # Judged after a 5 s transient: the arms have collapsed well before the 15 s end.
+    code = main(["--robot", "ur5", "--agents", "2", "--duration", "15", "--set",
+                 "controller.K=0.02", "--set", "controller.Gamma=0.01", "--set",
+                 "metrics.transient=5", "--out", str(out), "--quiet", "--no-figures"])
     assert code == EXIT_NOT_CONVERGED == 4
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "not converged: agent" in err[0] and "joint" in err[0]
