@@ -243,3 +243,17 @@ def test_a_reader_that_closes_the_output_early_is_not_an_error():
     proc.stdout.close()  # long before the interpreter has started, let alone written
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 141 and err == b"", err
+
+
+def test_a_broken_pipe_elsewhere_is_still_an_error(monkeypatch, capsys):
+    """A broken pipe that is not our output's (a child's, a socket's), with stdout fine:
+    exit 2 and the one-line error, not the quiet 141."""
+    from cdl_el.app import cli
+
+    def broken(argv):
+        raise BrokenPipeError(32, "Broken pipe")
+
+    monkeypatch.setattr(cli, "robots_command", broken)
+    assert main(["robots"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("cdl-el: error: Broken pipe") and len(err.splitlines()) == 1

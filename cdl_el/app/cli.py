@@ -496,6 +496,19 @@ def entry() -> None:
     os._exit(code)
 
 
+def _reader_gone(stream) -> bool:
+    """Whether ``stream`` is a pipe whose reading end was closed (poll reports an error
+    on its writing end)."""
+    import select
+
+    try:
+        poller = select.poll()
+        poller.register(stream.fileno(), select.POLLOUT)
+        return any(events & select.POLLERR for _, events in poller.poll(0))
+    except (AttributeError, OSError, ValueError):  # no poll, no file descriptor
+        return False
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """The command line; returns the exit code (:func:`entry` is the console script)."""
     global _STARTED
@@ -523,13 +536,14 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise
         sys.stderr.write(f"cdl-el: error: {exc}\n")
         return exc.exit_code
-    except BrokenPipeError:
-        # The reader closed our output (cdl-el robots | head): nothing is wrong, and nothing
-        # is left to say. Output goes nowhere from here, so that the exit's flush is quiet.
-        with contextlib.suppress(OSError, ValueError):
-            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-        return EXIT_PIPE_CLOSED
     except OSError as exc:
+        if isinstance(exc, BrokenPipeError) and _reader_gone(sys.stdout):
+            # The reader closed our output (cdl-el robots | head): nothing is wrong, and
+            # nothing is left to say. Output goes nowhere from here, so that the exit's
+            # flush is quiet too. (Another broken pipe is an error, below.)
+            with contextlib.suppress(OSError, ValueError):
+                os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+            return EXIT_PIPE_CLOSED
         if debug:
             raise
         sys.stderr.write(f"cdl-el: error: {exc.strerror or exc}: "
