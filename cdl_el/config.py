@@ -436,6 +436,10 @@ def validate(raw: Mapping[str, Any], base_dir: Path | None = None) -> dict[str, 
     if out["robots"]["urdf"] is not None:
         out["robots"]["urdf"] = [str((base / p).resolve()) if not Path(p).is_absolute() else p
                                  for p in out["robots"]["urdf"]]
+        for path in out["robots"]["urdf"]:  # here, not when the robots load: no heavy imports
+            if not Path(path).is_file():
+                raise ConfigError("robots.urdf", f"URDF file '{path}' does not exist; check "
+                                                 "the path")
     _check_consistency(out)
     from cdl_el.events import validate_events
 

@@ -117,10 +117,11 @@ print(code, [m for m in {heavy!r} if m in sys.modules])
     ["--set", "controller.lamda=3"],
     ["nonexistent.toml"],
     ["--reuse", "no/such/run"],
+    ["--urdf", "missing.urdf", "--agents", "2"],
     ["--out", "."],  # exists already
 ])
 def test_config_errors_are_answered_before_the_heavy_imports(tmp_path, args):
-    """A misspelled key, a missing config or run, an existing --out: exit 2 before
+    """A misspelled key, a missing config, run or URDF, an existing --out: exit 2 before
     Pinocchio, numba, SciPy or Matplotlib are imported (a fraction of a second, not the
     seconds a run's start-up takes)."""
     proc = subprocess.run([sys.executable, "-c", _REFUSED_BEFORE_IMPORTS.format(heavy=_HEAVY),

@@ -109,6 +109,9 @@ def test_record_figures_are_claimed_once_from_either_end(tmp_path):
     assert not tmp_path.exists()
 
 
+# The figure processes render every record figure twice (theirs, and again to compare):
+# several seconds each, so the full suite's, not the quick tier's.
+@pytest.mark.slow
 @pytest.mark.parametrize("cut", [False, True])
 def test_layer_1_figure_drawn_in_advance_is_the_one_of_the_final_records(tmp_path,
                                                                         monkeypatch, cut):
@@ -154,6 +157,7 @@ def test_layer_1_figure_drawn_in_advance_is_the_one_of_the_final_records(tmp_pat
         assert (into / f"{name}.png").read_bytes() == (again / f"{name}.png").read_bytes(), name
 
 
+@pytest.mark.slow
 def test_record_process_draws_every_figure_it_claims(tmp_path, monkeypatch):
     """The record-figure process draws each figure nobody else claimed, byte for byte as
     drawn after the evaluation; one the caller claimed is neither drawn by it nor reported
@@ -202,6 +206,7 @@ def test_figure_processes_leave_signals_to_the_parent_and_stop_on_a_hard_exit():
         os.waitpid(slow, 0)
 
 
+@pytest.mark.slow
 def test_record_figures_rendered_during_the_evaluation_are_the_same(tmp_path, monkeypatch):
     """With two CPUs the figures of the records alone are rendered by a forked process while
     the run is evaluated (that of layer 1 even before, while the other process finished its
