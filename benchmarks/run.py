@@ -263,9 +263,10 @@ def sweep_benchmark() -> dict:
 def e2e_benchmark(repeats: int = 2) -> dict:
     """The paper's ``cdl-el`` (no arguments: 300 s, figures included) end to end, warm (one
     run first), as a user runs it, with its phases (the CLI's ``--timings``: start-up, the
-    scenario, compilation or cache loading, simulation, evaluation, figures, writing); the
-    plant's floor measured in this session (the same number of merged ABA calls alone) and
-    the plain NumPy loop (:mod:`cdl_el.simulation.reference`, 3 s, scaled to 300 s)."""
+    heavy imports, the scenario, compilation or cache loading, simulation, evaluation,
+    figures, writing); the plant's floor measured in this session (the same number of
+    merged ABA calls alone) and the plain NumPy loop (:mod:`cdl_el.simulation.reference`,
+    3 s, scaled to 300 s)."""
     with tempfile.TemporaryDirectory() as tmp:
         subprocess.run([sys.executable, "-m", "cdl_el", "--out", f"{tmp}/warm", "--quiet"],
                        check=True, cwd=tmp)
@@ -310,9 +311,10 @@ def main() -> None:
     if args.e2e:
         r = e2e_benchmark()
         print("| phase | wall [s] |\n|---|---|")
-        for key in ("startup_s", "prepare_s", "compile_s", "simulation_s", "evaluation_s",
-                    "figures_s", "writing_s", "other_s", "total_s"):
-            print(f"| {key[:-2].replace('_', ' ')} | {r[key]:.2f} |")
+        for key in ("startup_s", "imports_s", "prepare_s", "compile_s", "simulation_s",
+                    "evaluation_s", "figures_s", "writing_s", "other_s", "total_s"):
+            if key in r:
+                print(f"| {key[:-2].replace('_', ' ')} | {r[key]:.2f} |")
         print(f"\nplant floor (1.2 M merged ABA calls alone): {r['floor_s']:.2f} s; simulation "
               f"/ floor = {r['simulation_over_floor']:.2f}")
         print(f"plain NumPy loop for the same 300 s: {r['numpy_loop_s']:.0f} s; "

@@ -255,6 +255,11 @@ def execute(options: RunOptions, scenario: Scenario | None = None, *,
     Returns:
         The written :class:`Run` and its :class:`~cdl_el.results.Evaluation`.
     """
+    # The scenario first: bad input fails before the imports below (prepare validates before
+    # it imports anything heavy).
+    preparing = time.perf_counter()
+    scn = prepare(options) if scenario is None else scenario
+    prepared = time.perf_counter() - preparing
     from cdl_el.learner import learned
     from cdl_el.results import (
         evaluate,
@@ -264,9 +269,6 @@ def execute(options: RunOptions, scenario: Scenario | None = None, *,
         write_run,
     )
 
-    preparing = time.perf_counter()
-    scn = prepare(options) if scenario is None else scenario
-    prepared = time.perf_counter() - preparing
     cfg = scn.config
     mode = cfg["controller"]["mode"]
     W0 = centers0 = reused_from = None
@@ -378,7 +380,7 @@ def _raw_config(options: RunOptions) -> tuple[dict[str, Any], Path]:
 
 def _urdf_robot_name(path: Path) -> str:
     """The ``<robot name>`` of a URDF file, else the file's stem (a scenario name only; the
-    file itself is read and checked when the robots are loaded)."""
+    file's contents are checked when the robots are loaded)."""
     import xml.etree.ElementTree as ET
 
     try:
@@ -393,6 +395,8 @@ def _apply_options(raw: dict[str, Any], options: RunOptions) -> None:
     from cdl_el import config as config_mod
     from cdl_el.graph import default_edges
 
+    if options.urdf is not None and not Path(options.urdf).is_file():
+        raise ConfigError("--urdf", f"URDF file '{options.urdf}' does not exist; check the path")
     for key, value in options.overrides:
         config_mod.apply_override(raw, key, value)
     if options.duration is not None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 
@@ -118,6 +119,7 @@ print(code, [m for m in {heavy!r} if m in sys.modules])
     ["nonexistent.toml"],
     ["--reuse", "no/such/run"],
     ["--urdf", "missing.urdf", "--agents", "2"],
+    ["paper_2dof", "--urdf", "missing.urdf"],  # a config with its own leader
     ["--out", "."],  # exists already
 ])
 def test_config_errors_are_answered_before_the_heavy_imports(tmp_path, args):
@@ -236,25 +238,57 @@ def test_help_lists_exit_codes_scenarios_and_defaults(capsys):
     assert "option '--agents': must be >= 1" in capsys.readouterr().err
 
 
-def test_a_reader_that_closes_the_output_early_is_not_an_error():
+def _without_unbuffered() -> dict[str, str]:
+    """This environment with Python's default buffering (a closed pipe then shows only when
+    the buffer is flushed)."""
+    return {k: v for k, v in os.environ.items() if k != "PYTHONUNBUFFERED"}
+
+
+@pytest.mark.parametrize("buffered", [True, False])
+def test_a_reader_that_closes_the_output_early_is_not_an_error(buffered):
     """``cdl-el robots | head``: the reader closes the pipe before the table is written;
-    exit 141 (as SIGPIPE would end a C tool), nothing on stderr."""
-    proc = subprocess.Popen([sys.executable, "-m", "cdl_el", "robots"],
+    exit 141 (as SIGPIPE would end a C tool), nothing on stderr, with stdout buffered (the
+    default) or not."""
+    env = _without_unbuffered() if buffered else {**os.environ, "PYTHONUNBUFFERED": "1"}
+    proc = subprocess.Popen([sys.executable, "-m", "cdl_el", "robots"], env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     proc.stdout.close()  # long before the interpreter has started, let alone written
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 141 and err == b"", err
 
 
-def test_a_broken_pipe_elsewhere_is_still_an_error(monkeypatch, capsys):
-    """A broken pipe that is not our output's (a child's, a socket's), with stdout fine:
-    exit 2 and the one-line error, not the quiet 141."""
-    from cdl_el.app import cli
+def test_a_run_whose_reader_has_gone_keeps_its_outcome(tmp_path):
+    """``cdl-el ... | head`` on a run that diverges: stdout's reader is gone before the
+    summary, yet the exit code is the run's (3) and its message reaches stderr."""
+    out = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, "-m", "cdl_el", "--duration", "20", "--set",
+                             "simulation.divergence_bound=0.9", "--no-figures", "--out",
+                             str(out)], env=_without_unbuffered(), cwd=tmp_path,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    proc.stdout.close()
+    _, err = proc.communicate(timeout=300)
+    assert proc.returncode == 3, err
+    assert b"diverged at t = " in err and b"Traceback" not in err
+    assert (out / "metrics.json").is_file()
 
-    def broken(argv):
-        raise BrokenPipeError(32, "Broken pipe")
 
-    monkeypatch.setattr(cli, "robots_command", broken)
-    assert main(["robots"]) == 2
-    err = capsys.readouterr().err
-    assert err.startswith("cdl-el: error: Broken pipe") and len(err.splitlines()) == 1
+_BROKEN_PIPE_ELSEWHERE = """
+import sys
+from cdl_el.app import cli
+
+def broken(argv):
+    raise BrokenPipeError(32, "Broken pipe")
+
+cli.robots_command = broken
+sys.exit(cli.main(["robots"]))
+"""
+
+
+def test_a_broken_pipe_elsewhere_is_still_an_error():
+    """A broken pipe that is not our output's (a child's, a socket's), with stdout a pipe
+    still being read: exit 2 and the one-line error, not the quiet 141."""
+    proc = subprocess.run([sys.executable, "-c", _BROKEN_PIPE_ELSEWHERE], capture_output=True,
+                          text=True, timeout=120)
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stderr.startswith("cdl-el: error: Broken pipe")
+    assert len(proc.stderr.splitlines()) == 1

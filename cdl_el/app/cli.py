@@ -170,11 +170,13 @@ def run(args: argparse.Namespace) -> int:
     out = options.out if options.out is not None else default_out(cfg["scenario"]["name"])
     if out.exists():
         raise ConfigError("--out", f"'{out}' already exists; choose another directory")
+    checked = time.perf_counter()
     from cdl_el.results import partial_path
     from cdl_el.scenario import build
 
+    imported = time.perf_counter()
     scn = build(cfg)
-    prepared = time.perf_counter() - entered
+    prepared = time.perf_counter() - imported + (checked - entered)
     monitor, server = _live_view(scn) if args.view else (None, None)
     with _StopFlag(partial=partial_path(out)) as stop:
         try:
@@ -188,10 +190,18 @@ def run(args: argparse.Namespace) -> int:
     if args.timings is not None:
         # For benchmarks/run.py: the phases of this job, and all of it since main() began.
         args.timings.write_text(json.dumps({**result.timings, "prepare_s": prepared,
+                                            "imports_s": imported - checked,
                                             "in_process_s": time.perf_counter() - _STARTED}))
     if not args.quiet:
-        print(summary_table(metrics))
-        print(f"run directory: {out}")
+        try:
+            print(summary_table(metrics))
+            print(f"run directory: {out}", flush=True)
+        except BrokenPipeError:
+            # The reader has gone (cdl-el | head): the run's own outcome below still counts,
+            # and its messages go to stderr.
+            if not _reader_gone(sys.stdout):
+                raise
+            _silence_stdout()
     for warning in metrics.get("warnings", []):
         sys.stderr.write(f"cdl-el: warning: {warning}\n")
     status = metrics["status"]
@@ -509,6 +519,17 @@ def _reader_gone(stream) -> bool:
         return False
 
 
+def _silence_stdout() -> None:
+    """Send stdout to /dev/null, and drop what is buffered for the reader that has gone, so
+    that later output and the exit's flush are quiet."""
+    with contextlib.suppress(OSError, ValueError):
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+    with contextlib.suppress(OSError, ValueError):
+        sys.stdout.flush()  # into /dev/null now
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """The command line; returns the exit code (:func:`entry` is the console script)."""
     global _STARTED
@@ -520,17 +541,20 @@ def main(argv: Sequence[str] | None = None) -> int:
         verb = argv.pop(0)
     try:
         if verb == "run":
-            args = _run_parser().parse_args(argv)
-            return run(args)
-        if verb == "sweep":
-            return sweep_command(argv)
-        if verb == "robots":
-            return robots_command(argv)
-        if verb == "configs":
-            return configs_command(argv)
-        if verb == "play":
-            return play_command(argv)
-        raise AssertionError(verb)  # pragma: no cover
+            code = run(_run_parser().parse_args(argv))
+        elif verb == "sweep":
+            code = sweep_command(argv)
+        elif verb == "robots":
+            code = robots_command(argv)
+        elif verb == "configs":
+            code = configs_command(argv)
+        elif verb == "play":
+            code = play_command(argv)
+        else:  # pragma: no cover
+            raise AssertionError(verb)
+        # Here, not at the interpreter's exit: a reader that has gone shows now, as below.
+        sys.stdout.flush()
+        return code
     except CdlError as exc:
         if debug:
             raise
@@ -539,10 +563,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except OSError as exc:
         if isinstance(exc, BrokenPipeError) and _reader_gone(sys.stdout):
             # The reader closed our output (cdl-el robots | head): nothing is wrong, and
-            # nothing is left to say. Output goes nowhere from here, so that the exit's
-            # flush is quiet too. (Another broken pipe is an error, below.)
-            with contextlib.suppress(OSError, ValueError):
-                os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+            # nothing is left to say. (Another broken pipe is an error, below.)
+            _silence_stdout()
             return EXIT_PIPE_CLOSED
         if debug:
             raise
