@@ -553,7 +553,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         else:  # pragma: no cover
             raise AssertionError(verb)
         # Here, not at the interpreter's exit: a reader that has gone shows now, as below.
-        sys.stdout.flush()
+        if sys.stdout is not None:  # (None in a windowless interpreter)
+            sys.stdout.flush()
         return code
     except CdlError as exc:
         if debug:
