@@ -63,6 +63,36 @@ def test_precompile_fills_the_cache_for_the_first_run(precompiled_copy):
     assert compiled < 1.0
 
 
+_ARM_IN_WATER = """
+import sys
+from numba.core.registry import CPUDispatcher
+from cdl_el.app.cli import main
+assert main(["--robot", "ur5", "--agents", "2", "--duration", "0.05", "--environment",
+             "underwater", "--set", "controller.torque_limit=50", "--out", sys.argv[2],
+             "--quiet", "--no-figures"]) == 0
+compiled = sorted(
+    f"{name}.{attr}" for name, module in list(sys.modules.items())
+    if name.startswith("cdl_el") and module.__file__.startswith(sys.argv[1])
+    for attr, fn in vars(module).items()
+    if isinstance(fn, CPUDispatcher) and sum(fn.stats.cache_misses.values()))
+print(compiled)
+"""
+
+
+@pytest.mark.slow
+@pytest.mark.xdist_group("kernel_cache")
+def test_precompile_covers_an_arm_in_water_with_torque_limits(precompiled_copy, tmp_path):
+    """After ``python -m cdl_el.precompile``, a first UR5 run under water with torque limits
+    (the plant's compiled environment term) compiles no kernel: every one it calls is
+    loaded from the cache, none compiled for a signature the install missed (a read-only
+    torque limit once was one)."""
+    copy = precompiled_copy[0]
+    env = {**os.environ, "PYTHONPATH": str(copy)}
+    out = subprocess.run([sys.executable, "-c", _ARM_IN_WATER, str(copy), str(tmp_path / "run")],
+                         env=env, check=True, cwd=copy, capture_output=True, text=True).stdout
+    assert out.strip() == "[]", out
+
+
 @pytest.mark.slow
 @pytest.mark.xdist_group("kernel_cache")
 def test_edit_to_an_inlined_function_takes_effect(precompiled_copy):

@@ -322,7 +322,10 @@ class EnvironmentForces:
         views = [np.asarray(a).reshape(1, N, n) for a in (q, dq, tau, out)]
         for v, a in zip(views, (q, dq, tau, out), strict=True):
             assert np.shares_memory(v, a)  # views, not copies: the buffers are read per call
-        limit = np.ascontiguousarray(np.broadcast_to(limit, (N, n)), dtype=float)
+        # A writable copy: a broadcast view is read-only, a type of its own to numba, which
+        # would compile applied_torque again at a run's start instead of loading the
+        # signature precompiled at install (SIGNATURES).
+        limit = np.array(np.broadcast_to(limit, (N, n)), dtype=float, order="C")
         kinds, parents, table, params = self.kinds, self.parents, self.table, self.params
 
         def apply() -> None:
