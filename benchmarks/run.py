@@ -313,8 +313,7 @@ def main() -> None:
         print("| phase | wall [s] |\n|---|---|")
         for key in ("startup_s", "imports_s", "prepare_s", "compile_s", "simulation_s",
                     "evaluation_s", "figures_s", "writing_s", "other_s", "total_s"):
-            if key in r:
-                print(f"| {key[:-2].replace('_', ' ')} | {r[key]:.2f} |")
+            print(f"| {key[:-2].replace('_', ' ')} | {r[key]:.2f} |")
         print(f"\nplant floor (1.2 M merged ABA calls alone): {r['floor_s']:.2f} s; simulation "
               f"/ floor = {r['simulation_over_floor']:.2f}")
         print(f"plain NumPy loop for the same 300 s: {r['numpy_loop_s']:.0f} s; "

@@ -395,8 +395,8 @@ def _apply_options(raw: dict[str, Any], options: RunOptions) -> None:
     from cdl_el import config as config_mod
     from cdl_el.graph import default_edges
 
-    if options.urdf is not None and not Path(options.urdf).is_file():
-        raise ConfigError("--urdf", f"URDF file '{options.urdf}' does not exist; check the path")
+    if options.urdf is not None:  # before the explicit-leader check below loads it
+        config_mod.require_urdf_file(options.urdf, "--urdf")
     for key, value in options.overrides:
         config_mod.apply_override(raw, key, value)
     if options.duration is not None:

@@ -383,6 +383,13 @@ def _suggest(name: str, options: list[str]) -> str:
     return f"; did you mean '{close[0]}'?" if close else f"; valid keys: {', '.join(options)}"
 
 
+def require_urdf_file(path: str | Path, key: str) -> None:
+    """Refuse a URDF path that is not a file, naming ``key`` (a config key or an option):
+    checked with the config, before the robots (and Pinocchio) are loaded."""
+    if not Path(path).is_file():
+        raise ConfigError(key, f"URDF file '{path}' does not exist; check the path")
+
+
 def validate(raw: Mapping[str, Any], base_dir: Path | None = None) -> dict[str, Any]:
     """Check ``raw`` against :data:`SCHEMA`, fill in defaults, resolve URDF paths.
 
@@ -436,10 +443,8 @@ def validate(raw: Mapping[str, Any], base_dir: Path | None = None) -> dict[str, 
     if out["robots"]["urdf"] is not None:
         out["robots"]["urdf"] = [str((base / p).resolve()) if not Path(p).is_absolute() else p
                                  for p in out["robots"]["urdf"]]
-        for path in out["robots"]["urdf"]:  # here, not when the robots load: no heavy imports
-            if not Path(path).is_file():
-                raise ConfigError("robots.urdf", f"URDF file '{path}' does not exist; check "
-                                                 "the path")
+        for path in out["robots"]["urdf"]:
+            require_urdf_file(path, "robots.urdf")
     _check_consistency(out)
     from cdl_el.events import validate_events
 
