@@ -260,27 +260,30 @@ def sweep_benchmark() -> dict:
             "workers": __import__("os").cpu_count()}
 
 
-def e2e_benchmark(repeats: int = 2) -> dict:
+def e2e_benchmark(repeats: int = 3) -> dict:
     """The paper's ``cdl-el`` (no arguments: 300 s, figures included) end to end, warm (one
     run first), as a user runs it, with its phases (the CLI's ``--timings``: start-up, the
     heavy imports, the scenario, compilation or cache loading, simulation, evaluation,
-    figures, writing); the plant's floor measured in this session (the same number of
-    merged ABA calls alone) and the plain NumPy loop (:mod:`cdl_el.simulation.reference`,
-    3 s, scaled to 300 s)."""
+    figures, writing); the plant's floor (the same number of merged ABA calls alone) and the
+    plain NumPy loop (:mod:`cdl_el.simulation.reference`, 3 s, scaled to 300 s).
+
+    The floor is measured just before each of the ``repeats`` runs, not once after them: on
+    a machine whose speed drifts (a shared one), a floor taken minutes apart from the
+    simulation it divides misstates the ratio either way. The phases are those of the run
+    with the least total; simulation / floor is the least simulation over the least floor
+    (noise only ever adds time), and each run's own ratio is kept beside it."""
+    floors, runs = [], []
     with tempfile.TemporaryDirectory() as tmp:
         subprocess.run([sys.executable, "-m", "cdl_el", "--out", f"{tmp}/warm", "--quiet"],
                        check=True, cwd=tmp)
-        best = None
         for k in range(repeats):
+            floors.append(run_case({"name": "floor", "duration": 300.0})["wall_s"])
             started = time.perf_counter()
             subprocess.run([sys.executable, "-m", "cdl_el", "--out", f"{tmp}/run{k}", "--quiet",
                             "--timings", f"{tmp}/t{k}.json"], check=True, cwd=tmp)
             total = time.perf_counter() - started
-            phases = json.loads(Path(f"{tmp}/t{k}.json").read_text())
-            if best is None or total < best[0]:
-                best = (total, phases)
-    total, phases = best
-    floor = run_case({"name": "floor", "duration": 300.0})
+            runs.append((total, json.loads(Path(f"{tmp}/t{k}.json").read_text())))
+    total, phases = min(runs, key=lambda r: r[0])
     ref = run_case({"name": "reference", "duration": 3.0})
     steps = 300_000
     numpy_loop = ref["us_per_step"] * 1e-6 * steps
@@ -288,8 +291,11 @@ def e2e_benchmark(repeats: int = 2) -> dict:
            **{k: v for k, v in phases.items() if k != "in_process_s"},
            "other_s": phases["in_process_s"] - sum(v for k, v in phases.items()
                                                    if k != "in_process_s"),
-           "floor_s": floor["wall_s"], "numpy_loop_s": numpy_loop}
-    out["simulation_over_floor"] = out["simulation_s"] / out["floor_s"]
+           "floor_s": min(floors), "numpy_loop_s": numpy_loop, "repeats": repeats,
+           "totals_s": [r[0] for r in runs], "floors_s": floors,
+           "simulation_over_floor_per_run": [r[1]["simulation_s"] / f
+                                             for r, f in zip(runs, floors, strict=True)]}
+    out["simulation_over_floor"] = min(r[1]["simulation_s"] for r in runs) / min(floors)
     out["numpy_loop_over_total"] = numpy_loop / total
     return out
 
@@ -314,8 +320,12 @@ def main() -> None:
         for key in ("startup_s", "imports_s", "prepare_s", "compile_s", "simulation_s",
                     "evaluation_s", "figures_s", "writing_s", "other_s", "total_s"):
             print(f"| {key[:-2].replace('_', ' ')} | {r[key]:.2f} |")
-        print(f"\nplant floor (1.2 M merged ABA calls alone): {r['floor_s']:.2f} s; simulation "
-              f"/ floor = {r['simulation_over_floor']:.2f}")
+        per_run = ", ".join(f"{x:.2f}" for x in r["simulation_over_floor_per_run"])
+        print(f"\n(the run with the least total of {r['repeats']}: "
+              f"{', '.join(f'{x:.2f}' for x in r['totals_s'])} s)")
+        print(f"plant floor (1.2 M merged ABA calls alone, before each run): {r['floor_s']:.2f} s "
+              f"at least ({', '.join(f'{x:.2f}' for x in r['floors_s'])}); simulation / floor = "
+              f"{r['simulation_over_floor']:.2f} (each run against its own floor: {per_run})")
         print(f"plain NumPy loop for the same 300 s: {r['numpy_loop_s']:.0f} s; "
               f"{r['numpy_loop_over_total']:.1f}x the end-to-end job")
         if args.json:
