@@ -238,13 +238,8 @@ def _agent(fw, iw, stage, step, kout, i):
     _, och, oA, oW = state_offsets(N, n)
     oxs, oko = iw[I_FOFF + F_XS], iw[I_FOFF + kout]
     par = _f(fw, iw, F_PAR)
-    # The controller's q, q': measured (with the sensors' noise), not the plant's state.
-    omeas = iw[I_FOFF + F_MEAS]
-    q = _at(fw, omeas, (N, n))
-    dq = _at(fw, omeas + N * n, (N, n))
     chihat = _at(fw, oxs + och, (N, m))
     Ahat = _at(fw, oxs + oA, (N, m, m))
-    W = _at(fw, iw[I_FOFF + F_X] + oW, (N, n, P))
     kchi = _at(fw, oko + och, (N, m))
     kA = _at(fw, oko + oA, (N, m, m))
     # The leader's state at this stage: row 2 (step - block) + (0, 1, 1, 2)[stage] of the
@@ -252,6 +247,24 @@ def _agent(fw, iw, stage, step, kout, i):
     row = 2 * (step - iw[I_BLOCK]) + (stage + 1) // 2
     chi0 = _at(fw, iw[I_FOFF + F_CHI] + row * m, (m,))
     A0 = _at(fw, iw[I_FOFF + F_A0], (m, m))
+    if iw[I_COMM] == 0:
+        agent_estimator(i, chihat, Ahat, chi0, A0, _i(iw, J_PTR), _i(iw, J_SRC),
+                        _f(fw, iw, F_INW), par[P_BETA1], par[P_BETA2], kchi, kA)
+    else:
+        E = iw[I_EDGES]
+        agent_estimator_messages(
+            i, chihat, Ahat, chi0, A0, _i(iw, J_PTR), _i(iw, J_SRC), _f(fw, iw, F_INW),
+            par[P_BETA1], par[P_BETA2], _i(iw, J_USE), iw[I_PERIOD] > 0, iw[I_PREDICT] != 0,
+            _at(fw, iw[I_FOFF + F_HELD_S], (E, m)), _at(fw, iw[I_FOFF + F_HELD_A], (E, m, m)),
+            kchi, kA, _at(fw, iw[I_FOFF + F_HELD_K] + stage * E * m, (E, m)))
+    if i < iw[I_OWN_LO] or i >= iw[I_OWN_HI]:
+        return  # another process integrates this arm
+    # Layer 2's views only for an arm this process integrates (another's stops at layer 1).
+    # The controller's q, q': measured (with the sensors' noise), not the plant's state.
+    omeas = iw[I_FOFF + F_MEAS]
+    q = _at(fw, omeas, (N, n))
+    dq = _at(fw, omeas + N * n, (N, n))
+    W = _at(fw, iw[I_FOFF + F_X] + oW, (N, n, P))
     nodes = iw[I_NODES]
     grid = _at(fw, iw[I_FOFF + F_GRID], (m, nodes))
     inv_eta2 = _f(fw, iw, F_IETA)
@@ -270,18 +283,6 @@ def _agent(fw, iw, stage, step, kout, i):
     z, D = scratch[:m], scratch[m:]
     Pi = active[i]
     adapt = iw[I_ADAPT] != 0
-    if iw[I_COMM] == 0:
-        agent_estimator(i, chihat, Ahat, chi0, A0, _i(iw, J_PTR), _i(iw, J_SRC),
-                        _f(fw, iw, F_INW), par[P_BETA1], par[P_BETA2], kchi, kA)
-    else:
-        E = iw[I_EDGES]
-        agent_estimator_messages(
-            i, chihat, Ahat, chi0, A0, _i(iw, J_PTR), _i(iw, J_SRC), _f(fw, iw, F_INW),
-            par[P_BETA1], par[P_BETA2], _i(iw, J_USE), iw[I_PERIOD] > 0, iw[I_PREDICT] != 0,
-            _at(fw, iw[I_FOFF + F_HELD_S], (E, m)), _at(fw, iw[I_FOFF + F_HELD_A], (E, m, m)),
-            kchi, kA, _at(fw, iw[I_FOFF + F_HELD_K] + stage * E * m, (E, m)))
-    if i < iw[I_OWN_LO] or i >= iw[I_OWN_HI]:
-        return  # another process integrates this arm
     if iw[I_KIND] == 0:
         agent_input(i, q, dq, z)
         oS = iw[I_FOFF + F_S]

@@ -46,12 +46,18 @@ def lattice_features(z: NDArray, grid: NDArray, inv_eta2: NDArray, out: NDArray)
 
 @njit(cache=True, inline="always")
 def lattice_factors(z, grid, inv_eta2, g):
-    """g[d, c] = exp(-(z_d - grid[d, c])^2 / eta_d^2): S(z) is the outer product of the rows."""
+    """g[d, c] = exp(-(z_d - grid[d, c])^2 / eta_d^2): S(z) is the outer product of the rows.
+
+    The exponential is :func:`exp_neg`, as for a trajectory network's features: within 2 ulp
+    of NumPy's and, unlike a call of libm's exp per factor, compiled into the loop (a third
+    of the time of the paper's 16 factors per agent and stage here, where the factors were
+    as costly as the 256-neuron outer product).
+    """
     dim, k = grid.shape
     for d in range(dim):
         for c in range(k):
             u = z[d] - grid[d, c]
-            g[d, c] = np.exp(-u * u * inv_eta2[d])
+            g[d, c] = exp_neg(u * u * inv_eta2[d])
 
 
 @njit(cache=True, inline="always")
