@@ -267,17 +267,22 @@ def e2e_benchmark(repeats: int = 3) -> dict:
     figures, writing); the plant's floor (the same number of merged ABA calls alone) and the
     plain NumPy loop (:mod:`cdl_el.simulation.reference`, 3 s, scaled to 300 s).
 
-    The floor is measured just before each of the ``repeats`` runs, not once after them: on
-    a machine whose speed drifts (a shared one), a floor taken minutes apart from the
-    simulation it divides misstates the ratio either way. The phases are those of the run
-    with the least total; simulation / floor is the least simulation over the least floor
-    (noise only ever adds time), and each run's own ratio is kept beside it."""
+    The floor is measured just before each of the ``repeats`` runs, not once after them, so
+    that the floors span the same stretch of time as the simulations: on a machine whose
+    speed drifts (a shared one), one floor taken minutes away from the runs could skew the
+    ratio either way. Noise only ever adds time, so each quantity's least value is its least
+    disturbed measurement: simulation / floor is the least simulation over the least floor
+    (the two may come from different runs), with each run's ratio against its own floor
+    beside it. The phases are those of the run with the least total."""
     floors, runs = [], []
     with tempfile.TemporaryDirectory() as tmp:
         subprocess.run([sys.executable, "-m", "cdl_el", "--out", f"{tmp}/warm", "--quiet"],
                        check=True, cwd=tmp)
         for k in range(repeats):
-            floors.append(run_case({"name": "floor", "duration": 300.0})["wall_s"])
+            floor = run_case({"name": "floor", "duration": 300.0})
+            if "error" in floor:
+                raise RuntimeError(f"the plant's floor failed: {floor['error']}")
+            floors.append(floor["wall_s"])
             started = time.perf_counter()
             subprocess.run([sys.executable, "-m", "cdl_el", "--out", f"{tmp}/run{k}", "--quiet",
                             "--timings", f"{tmp}/t{k}.json"], check=True, cwd=tmp)
@@ -285,6 +290,8 @@ def e2e_benchmark(repeats: int = 3) -> dict:
             runs.append((total, json.loads(Path(f"{tmp}/t{k}.json").read_text())))
     total, phases = min(runs, key=lambda r: r[0])
     ref = run_case({"name": "reference", "duration": 3.0})
+    if "error" in ref:
+        raise RuntimeError(f"the NumPy reference loop failed: {ref['error']}")
     steps = 300_000
     numpy_loop = ref["us_per_step"] * 1e-6 * steps
     out = {"total_s": total, "startup_s": total - phases["in_process_s"],
@@ -295,7 +302,8 @@ def e2e_benchmark(repeats: int = 3) -> dict:
            "totals_s": [r[0] for r in runs], "floors_s": floors,
            "simulation_over_floor_per_run": [r[1]["simulation_s"] / f
                                              for r, f in zip(runs, floors, strict=True)]}
-    out["simulation_over_floor"] = min(r[1]["simulation_s"] for r in runs) / min(floors)
+    out["simulation_min_s"] = min(r[1]["simulation_s"] for r in runs)
+    out["simulation_over_floor"] = out["simulation_min_s"] / min(floors)
     out["numpy_loop_over_total"] = numpy_loop / total
     return out
 
@@ -321,11 +329,13 @@ def main() -> None:
                     "evaluation_s", "figures_s", "writing_s", "other_s", "total_s"):
             print(f"| {key[:-2].replace('_', ' ')} | {r[key]:.2f} |")
         per_run = ", ".join(f"{x:.2f}" for x in r["simulation_over_floor_per_run"])
-        print(f"\n(the run with the least total of {r['repeats']}: "
+        print(f"\n(phases of the fastest of {r['repeats']} runs; totals "
               f"{', '.join(f'{x:.2f}' for x in r['totals_s'])} s)")
-        print(f"plant floor (1.2 M merged ABA calls alone, before each run): {r['floor_s']:.2f} s "
-              f"at least ({', '.join(f'{x:.2f}' for x in r['floors_s'])}); simulation / floor = "
-              f"{r['simulation_over_floor']:.2f} (each run against its own floor: {per_run})")
+        print(f"plant floor (1.2 M merged ABA calls alone, measured before each run): "
+              f"{r['floor_s']:.2f} s, the least of {', '.join(f'{x:.2f}' for x in r['floors_s'])}"
+              f" s; simulation / floor = {r['simulation_over_floor']:.2f} (the least simulation, "
+              f"{r['simulation_min_s']:.2f} s, over the least floor; each run over its own "
+              f"floor: {per_run})")
         print(f"plain NumPy loop for the same 300 s: {r['numpy_loop_s']:.0f} s; "
               f"{r['numpy_loop_over_total']:.1f}x the end-to-end job")
         if args.json:

@@ -165,7 +165,7 @@ EXP_NEG_MAX = 708.0
 
 @njit(cache=True, inline="always")
 def exp_neg(a):
-    """e^-a for 0 <= a <= EXP_NEG_MAX, within one ulp (NumPy's exp as the reference); 0
+    """e^-a for 0 <= a <= EXP_NEG_MAX, within 2 ulp (NumPy's exp as the reference); 0
     beyond, NaN for NaN. (Negative a below -709 would overflow the exponent's bits; the
     features' exponents are sums of squares.)
 
