@@ -145,6 +145,26 @@ def _environment_warnings(scn: Scenario) -> list[str]:
     return []
 
 
+def _robot_warnings(scn: Scenario) -> list[str]:
+    """A URDF whose movable joints branch (a humanoid, two arms, unlocked fingers) is
+    controlled whole, as one arm: said once per URDF, with the ``--chain`` that keeps one
+    branch (the one with the most joints), since one arm is usually what was meant."""
+    out, seen = [], set()
+    for robot in scn.robots:
+        if robot.source in seen:
+            continue
+        seen.add(robot.source)
+        root, tips = robot.branches()
+        if len(tips) < 2:
+            continue
+        longest = max(tips, key=lambda tip: tip[1])[0]
+        out.append(f"{robot.name}: the URDF's {robot.dof} movable joints form {len(tips)} "
+                   f"branches, ending at links {', '.join(tip for tip, _ in tips)}; all of "
+                   f"them were controlled as one arm. For one branch pass --chain ROOT:TIP "
+                   f"(robots.chain in a config), e.g. --chain {root}:{longest}")
+    return out
+
+
 def _has_environment_term(scn: Scenario) -> bool:
     """The world adds something to the arm's air dynamics (space, water, friction)."""
     env = scn.environment
@@ -533,7 +553,7 @@ def evaluate(scn: Scenario, res: SimulationResult, mode: str) -> Evaluation:
         "events": events,
         "communication": communication,
         "warnings": ([communication["warning"]] if communication.get("warning") else [])
-                    + _environment_warnings(scn),
+                    + _environment_warnings(scn) + _robot_warnings(scn),
         "environment": {**scn.environment.describe(),
                         "torque_limit": cfg["controller"]["torque_limit"]},
         "consolidation": method,

@@ -197,6 +197,54 @@ def test_chain_selects_one_arm_of_a_tree():
     assert baxter.joint_names[0] == "left_s0" and "right_s0" in baxter.locked
 
 
+def _two_branch_tree() -> str:
+    """Two branches off ``base``: l1-l2 ending at lb, and r1, a fixed joint, r2-r3 ending at
+    rc."""
+    fixed = ('<joint name="rf_fixed" type="fixed"><parent link="ra"/><child link="rf"/>'
+             '<origin xyz="0.1 0 0"/></joint>')
+    return _urdf(_joint("l1", "base", "la") + _joint("l2", "la", "lb")
+                 + _joint("r1", "base", "ra") + fixed + _joint("r2", "rf", "rb")
+                 + _joint("r3", "rb", "rc"), "la lb ra rf rb rc")
+
+
+def test_branches_of_a_tree_and_of_an_arm():
+    """Robot.branches: the root link and, per branch of movable joints, its end link and the
+    movable joints from the root to it (a fixed joint is not counted); a single branch for
+    every listed arm and for a tree cut to one branch by robots.chain."""
+    text = _two_branch_tree()
+    assert load_urdf_text(text, "t.urdf").branches() == ("base", [("lb", 2), ("rc", 3)])
+    assert load_urdf_text(text, "t.urdf", chain=("base", "rc")).branches() == (
+        "base", [("rc", 3)])
+    for name in ROBOTS:
+        root, tips = load_robot(name).branches()
+        assert len(tips) == 1 and tips[0][1] == EXPECTED_DOF[name], (name, root, tips)
+
+
+def test_a_branched_urdf_run_warns_with_a_chain_that_works(tmp_path, capsys):
+    """A run of a URDF whose joints branch says so, once, in metrics.json and on stderr,
+    naming every branch's end and a --chain for the branch with the most joints; that
+    --chain, as printed, gives a run without the warning."""
+    from cdl_el.app.cli import main
+
+    urdf = tmp_path / "tree.urdf"
+    urdf.write_text(_two_branch_tree())
+    common = ["--urdf", str(urdf), "--agents", "2", "--duration", "0.5", "--quiet",
+              "--no-figures"]
+    assert main([*common, "--out", str(tmp_path / "whole")]) == 0
+    err = capsys.readouterr().err
+    warnings = json.loads((tmp_path / "whole" / "metrics.json").read_text())["warnings"]
+    [warning] = [w for w in warnings if "branches" in w]
+    assert "5 movable joints form 2 branches, ending at links lb, rc" in warning
+    assert err.count("form 2 branches") == 1
+    chain = warning.split("e.g. --chain ")[1]
+    assert chain == "base:rc"
+    assert main([*common, "--chain", chain, "--out", str(tmp_path / "one")]) == 0
+    assert "branches" not in capsys.readouterr().err
+    metrics = json.loads((tmp_path / "one" / "metrics.json").read_text())
+    assert not any("branches" in w for w in metrics["warnings"])
+    assert len(metrics["agents"][0]["learned_H_relative_rms"]) == 3
+
+
 def test_undeclared_namespace_prefix_is_read():
     """A URDF with tool attributes whose prefix is never declared (drake:...) loads like
     Pinocchio reads it."""

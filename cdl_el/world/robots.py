@@ -153,6 +153,12 @@ class Robot:
     def joint_names(self) -> list[str]:
         return [str(name) for name in list(self.model.names)[1:]]
 
+    def branches(self) -> tuple[str, list[tuple[str, int]]]:
+        """The URDF's root link and, per branch of its movable joints (after locking), the
+        link at its end and the movable joints from the root to it, in file order: one
+        entry for an arm, several for a tree (a humanoid, two arms, unlocked fingers)."""
+        return urdf_branches(ET.fromstring(self.urdf_text))
+
     def configuration(self, theta: np.ndarray) -> np.ndarray:
         """Pinocchio configuration (nq,) of joint coordinates theta (nv,) [rad or m]."""
         if not self.has_continuous_joints:
@@ -209,6 +215,42 @@ def _check_structure(root: ET.Element, where: str) -> None:
 
 
 _MOVABLE = ("revolute", "continuous", "prismatic")
+
+
+def urdf_branches(root: ET.Element) -> tuple[str, list[tuple[str, int]]]:
+    """:meth:`Robot.branches` of a parsed URDF: its root link (the one that is no joint's
+    child) and, for each movable joint with no movable joint below its child link, that
+    child link and the number of movable joints on the path from the root to it."""
+    joints = [j for j in root.findall("joint")
+              if j.find("parent") is not None and j.find("child") is not None]
+    below: dict[str, list[ET.Element]] = {}
+    by_child: dict[str, ET.Element] = {}
+    for j in joints:
+        below.setdefault(j.find("parent").get("link", ""), []).append(j)
+        by_child[j.find("child").get("link", "")] = j
+    links = [link.get("name", "") for link in root.findall("link")]
+    root_link = next((link for link in links if link not in by_child), links[0] if links else "")
+
+    def moves_below(link: str) -> bool:
+        stack = list(below.get(link, []))
+        while stack:
+            j = stack.pop()
+            if j.get("type") in _MOVABLE:
+                return True
+            stack.extend(below.get(j.find("child").get("link", ""), []))
+        return False
+
+    def depth(link: str) -> int:
+        count = 0
+        while link in by_child:
+            j = by_child[link]
+            count += j.get("type") in _MOVABLE
+            link = j.find("parent").get("link", "")
+        return count
+
+    tips = [j.find("child").get("link", "") for j in joints
+            if j.get("type") in _MOVABLE and not moves_below(j.find("child").get("link", ""))]
+    return root_link, [(tip, depth(tip)) for tip in tips]
 
 
 def _locked_set(root: ET.Element, where: str, pattern: str | None,
