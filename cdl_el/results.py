@@ -147,21 +147,30 @@ def _environment_warnings(scn: Scenario) -> list[str]:
 
 def _robot_warnings(scn: Scenario) -> list[str]:
     """A URDF whose movable joints branch (a humanoid, two arms, unlocked fingers) is
-    controlled whole, as one arm: said once per URDF, with the ``--chain`` that keeps one
-    branch (the one with the most joints), since one arm is usually what was meant."""
+    controlled whole, as one arm: said once per arm (URDF and joints), with the ``--chain``
+    that keeps one branch (the one with the most joints), since one arm is usually what was
+    meant."""
+    import shlex
+
     out, seen = [], set()
     for robot in scn.robots:
-        if robot.source in seen:
+        key = (str(robot.source), tuple(robot.joint_names))
+        if key in seen:
             continue
-        seen.add(robot.source)
+        seen.add(key)
         root, tips = robot.branches()
         if len(tips) < 2:
             continue
+        ends = ", ".join(tip for tip, _ in tips[:8]) + (f", ... ({len(tips)} in all)"
+                                                         if len(tips) > 8 else "")
         longest = max(tips, key=lambda tip: tip[1])[0]
-        out.append(f"{robot.name}: the URDF's {robot.dof} movable joints form {len(tips)} "
-                   f"branches, ending at links {', '.join(tip for tip, _ in tips)}; all of "
-                   f"them were controlled as one arm. For one branch pass --chain ROOT:TIP "
-                   f"(robots.chain in a config), e.g. --chain {root}:{longest}")
+        # parse_chain splits ROOT:TIP at its one colon: names with a colon cannot be given.
+        hint = (f", e.g. --chain {shlex.quote(f'{root}:{longest}')}"
+                if ":" not in root + longest else "")
+        out.append(f"{robot.name} ({robot.source.name}): its {robot.dof} joints form "
+                   f"{len(tips)} branches, ending at links {ends}; all of them were controlled "
+                   f"as one arm. For one branch pass --chain ROOT:TIP (robots.chain in a "
+                   f"config){hint}")
     return out
 
 

@@ -75,7 +75,8 @@ def test_continuous_joints_enter_as_angles(name):
 
 
 def test_floating_base_and_closed_chain_are_refused():
-    """A floating joint and a link with two parents are clear RobotErrors."""
+    """A floating joint, a link with two parents, and joints that loop back to a link
+    (cut off from the root: Pinocchio would drop them unsaid) are clear RobotErrors."""
     floating = """<robot name="f"><link name="world"/><link name="b"/>
       <joint name="free" type="floating"><parent link="world"/><child link="b"/></joint>
       </robot>"""
@@ -90,6 +91,11 @@ def test_floating_base_and_closed_chain_are_refused():
         <limit lower="-1" upper="1" effort="1" velocity="1"/></joint></robot>"""
     with pytest.raises(RobotError, match="closed chain"):
         load_urdf_text(closed, "c.urdf")
+    fixed = '<joint name="{}" type="fixed"><parent link="{}"/><child link="{}"/></joint>'
+    loop = _urdf(_joint("j1", "base", "a") + fixed.format("xy", "x", "y")
+                 + fixed.format("yx", "y", "x") + _joint("xz", "x", "z"), "a x y z")
+    with pytest.raises(RobotError, match="loop through link"):
+        load_urdf_text(loop, "l.urdf")
 
 
 def test_unknown_robot_and_unknown_locked_joint():
@@ -234,7 +240,7 @@ def test_a_branched_urdf_run_warns_with_a_chain_that_works(tmp_path, capsys):
     err = capsys.readouterr().err
     warnings = json.loads((tmp_path / "whole" / "metrics.json").read_text())["warnings"]
     [warning] = [w for w in warnings if "branches" in w]
-    assert "5 movable joints form 2 branches, ending at links lb, rc" in warning
+    assert "(tree.urdf): its 5 joints form 2 branches, ending at links lb, rc" in warning
     assert err.count("form 2 branches") == 1
     chain = warning.split("e.g. --chain ")[1]
     assert chain == "base:rc"

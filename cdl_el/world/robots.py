@@ -212,6 +212,18 @@ def _check_structure(root: ET.Element, where: str) -> None:
                                  f"'{children[link]}' and '{jname}' (a closed chain); only "
                                  "serial/tree arms are supported")
             children[link] = jname
+    # Each link has one parent joint at most (above), so a loop is a link that is its own
+    # ancestor; Pinocchio would drop the part cut off from the root without a word.
+    parent_of = {j.find("child").get("link", ""): j.find("parent").get("link", "")
+                 for j in joints if j.find("child") is not None and j.find("parent") is not None}
+    for start in parent_of:
+        seen, link = {start}, parent_of[start]
+        while link in parent_of:
+            if link in seen:
+                raise RobotError(f"{where}: the joints form a loop through link '{link}' (a "
+                                 "closed chain); only serial/tree arms are supported")
+            seen.add(link)
+            link = parent_of[link]
 
 
 _MOVABLE = ("revolute", "continuous", "prismatic")
@@ -219,38 +231,46 @@ _MOVABLE = ("revolute", "continuous", "prismatic")
 
 def urdf_branches(root: ET.Element) -> tuple[str, list[tuple[str, int]]]:
     """:meth:`Robot.branches` of a parsed URDF: its root link (the one that is no joint's
-    child) and, for each movable joint with no movable joint below its child link, that
-    child link and the number of movable joints on the path from the root to it."""
+    child) and, for each movable joint below it with no movable joint below its own child
+    link, that child link and the number of movable joints on the path from the root to
+    it, in file order."""
     joints = [j for j in root.findall("joint")
               if j.find("parent") is not None and j.find("child") is not None]
     below: dict[str, list[ET.Element]] = {}
-    by_child: dict[str, ET.Element] = {}
     for j in joints:
         below.setdefault(j.find("parent").get("link", ""), []).append(j)
-        by_child[j.find("child").get("link", "")] = j
+    children = {j.find("child").get("link", "") for j in joints}
     links = [link.get("name", "") for link in root.findall("link")]
-    root_link = next((link for link in links if link not in by_child), links[0] if links else "")
-
-    def moves_below(link: str) -> bool:
-        stack = list(below.get(link, []))
-        while stack:
-            j = stack.pop()
-            if j.get("type") in _MOVABLE:
-                return True
-            stack.extend(below.get(j.find("child").get("link", ""), []))
-        return False
-
-    def depth(link: str) -> int:
-        count = 0
-        while link in by_child:
-            j = by_child[link]
-            count += j.get("type") in _MOVABLE
-            link = j.find("parent").get("link", "")
-        return count
-
-    tips = [j.find("child").get("link", "") for j in joints
-            if j.get("type") in _MOVABLE and not moves_below(j.find("child").get("link", ""))]
-    return root_link, [(tip, depth(tip)) for tip in tips]
+    root_link = next((link for link in links if link not in children), links[0] if links else "")
+    # Down from the root (a visited set: what hangs off the root is all the model holds):
+    # each joint's depth in movable joints and whether a movable joint lies below it.
+    depth: dict[int, int] = {}
+    moves_below: dict[int, bool] = {}
+    order: list[ET.Element] = []
+    stack, seen = [(root_link, 0)], {root_link}
+    while stack:
+        link, d = stack.pop()
+        for j in below.get(link, []):
+            child = j.find("child").get("link", "")
+            if child in seen:
+                continue
+            seen.add(child)
+            depth[id(j)] = d + (j.get("type") in _MOVABLE)
+            order.append(j)
+            stack.append((child, depth[id(j)]))
+    parent_joint = {j.find("child").get("link", ""): j for j in order}
+    for j in order:
+        moves_below[id(j)] = False
+    for j in order:  # mark every movable joint's ancestors
+        if j.get("type") not in _MOVABLE:
+            continue
+        link = j.find("parent").get("link", "")
+        while link in parent_joint and not moves_below[id(parent_joint[link])]:
+            moves_below[id(parent_joint[link])] = True
+            link = parent_joint[link].find("parent").get("link", "")
+    tips = [(j.find("child").get("link", ""), depth[id(j)]) for j in joints
+            if id(j) in depth and j.get("type") in _MOVABLE and not moves_below[id(j)]]
+    return root_link, tips
 
 
 def _locked_set(root: ET.Element, where: str, pattern: str | None,
