@@ -49,9 +49,9 @@ def lattice_factors(z, grid, inv_eta2, g):
     """g[d, c] = exp(-(z_d - grid[d, c])^2 / eta_d^2): S(z) is the outer product of the rows.
 
     The exponential is :func:`exp_neg`, as for a trajectory network's features: within 2 ulp
-    of NumPy's and, unlike a call of libm's exp per factor, compiled into the loop (a third
-    of the time of the paper's 16 factors per agent and stage here, where the factors were
-    as costly as the 256-neuron outer product).
+    of NumPy's and, unlike a call of libm's exp per factor, compiled into the loop. The
+    paper's 16 factors per agent and stage take a third of the time they took with libm's
+    exp, when they cost as much as the 256-neuron outer product.
     """
     dim, k = grid.shape
     for d in range(dim):
