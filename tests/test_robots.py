@@ -91,9 +91,8 @@ def test_floating_base_and_closed_chain_are_refused():
         <limit lower="-1" upper="1" effort="1" velocity="1"/></joint></robot>"""
     with pytest.raises(RobotError, match="closed chain"):
         load_urdf_text(closed, "c.urdf")
-    fixed = '<joint name="{}" type="fixed"><parent link="{}"/><child link="{}"/></joint>'
-    loop = _urdf(_joint("j1", "base", "a") + fixed.format("xy", "x", "y")
-                 + fixed.format("yx", "y", "x") + _joint("xz", "x", "z"), "a x y z")
+    loop = _urdf(_joint("j1", "base", "a") + _fixed("xy", "x", "y") + _fixed("yx", "y", "x")
+                 + _joint("xz", "x", "z"), "a x y z")
     with pytest.raises(RobotError, match="loop through link"):
         load_urdf_text(loop, "l.urdf")
 
@@ -165,6 +164,11 @@ def _joint(name: str, parent: str, child: str, extra: str = "") -> str:
             f'upper="1" effort="10" velocity="2"/>{extra}</joint>')
 
 
+def _fixed(name: str, parent: str, child: str) -> str:
+    return (f'<joint name="{name}" type="fixed"><parent link="{parent}"/><child '
+            f'link="{child}"/><origin xyz="0.1 0 0"/></joint>')
+
+
 def test_mimic_joints_and_their_drive_are_never_independent():
     """A gripper's drive joint, the knuckles that mimic it and what they move are locked,
     whatever their names; the arm joints stay."""
@@ -206,11 +210,9 @@ def test_chain_selects_one_arm_of_a_tree():
 def _two_branch_tree() -> str:
     """Two branches off ``base``: l1-l2 ending at lb, and r1, a fixed joint, r2-r3 ending at
     rc."""
-    fixed = ('<joint name="rf_fixed" type="fixed"><parent link="ra"/><child link="rf"/>'
-             '<origin xyz="0.1 0 0"/></joint>')
     return _urdf(_joint("l1", "base", "la") + _joint("l2", "la", "lb")
-                 + _joint("r1", "base", "ra") + fixed + _joint("r2", "rf", "rb")
-                 + _joint("r3", "rb", "rc"), "la lb ra rf rb rc")
+                 + _joint("r1", "base", "ra") + _fixed("rf_fixed", "ra", "rf")
+                 + _joint("r2", "rf", "rb") + _joint("r3", "rb", "rc"), "la lb ra rf rb rc")
 
 
 def test_branches_of_a_tree_and_of_an_arm():

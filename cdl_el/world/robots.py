@@ -196,9 +196,9 @@ class Robot:
 
 def _check_structure(root: ET.Element, where: str) -> None:
     """Refuse floating bases and closed chains before Pinocchio sees the file."""
-    joints = root.findall("joint")
     children: dict[str, str] = {}
-    for joint in joints:
+    parent_of: dict[str, str] = {}  # child link -> parent link
+    for joint in root.findall("joint"):
         jtype = joint.get("type", "")
         jname = joint.get("name", "?")
         if jtype in ("floating", "planar"):
@@ -212,10 +212,11 @@ def _check_structure(root: ET.Element, where: str) -> None:
                                  f"'{children[link]}' and '{jname}' (a closed chain); only "
                                  "serial/tree arms are supported")
             children[link] = jname
+            parent = joint.find("parent")
+            if parent is not None:
+                parent_of[link] = parent.get("link", "")
     # Each link has one parent joint at most (above), so a loop is a link that is its own
     # ancestor; Pinocchio would drop the part cut off from the root without a word.
-    parent_of = {j.find("child").get("link", ""): j.find("parent").get("link", "")
-                 for j in joints if j.find("child") is not None and j.find("parent") is not None}
     for start in parent_of:
         seen, link = {start}, parent_of[start]
         while link in parent_of:
@@ -229,48 +230,54 @@ def _check_structure(root: ET.Element, where: str) -> None:
 _MOVABLE = ("revolute", "continuous", "prismatic")
 
 
-def urdf_branches(root: ET.Element) -> tuple[str, list[tuple[str, int]]]:
-    """:meth:`Robot.branches` of a parsed URDF: its root link (the one that is no joint's
-    child) and, for each movable joint below it with no movable joint below its own child
-    link, that child link and the number of movable joints on the path from the root to
-    it, in file order."""
-    joints = [j for j in root.findall("joint")
-              if j.find("parent") is not None and j.find("child") is not None]
+def _tree(root: ET.Element) -> tuple[dict[str, list[ET.Element]], dict[str, ET.Element]]:
+    """The joints of a URDF below each link (parent link -> joints), and the joint above
+    each link (child link -> joint: one at most, :func:`_check_structure`)."""
     below: dict[str, list[ET.Element]] = {}
-    for j in joints:
-        below.setdefault(j.find("parent").get("link", ""), []).append(j)
-    children = {j.find("child").get("link", "") for j in joints}
-    links = [link.get("name", "") for link in root.findall("link")]
-    root_link = next((link for link in links if link not in children), links[0] if links else "")
-    # Down from the root (a visited set: what hangs off the root is all the model holds):
-    # each joint's depth in movable joints and whether a movable joint lies below it.
-    depth: dict[int, int] = {}
-    moves_below: dict[int, bool] = {}
-    order: list[ET.Element] = []
-    stack, seen = [(root_link, 0)], {root_link}
+    by_child: dict[str, ET.Element] = {}
+    for j in root.findall("joint"):
+        parent, child = j.find("parent"), j.find("child")
+        if parent is not None:
+            below.setdefault(parent.get("link", ""), []).append(j)
+        if child is not None:
+            by_child[child.get("link", "")] = j
+    return below, by_child
+
+
+def _moved_by(below: dict[str, list[ET.Element]], joint: ET.Element) -> set[str]:
+    """The joint itself (if movable) and every movable joint in the subtree of its child
+    link."""
+    out, stack = set(), [joint]
     while stack:
-        link, d = stack.pop()
-        for j in below.get(link, []):
-            child = j.find("child").get("link", "")
-            if child in seen:
-                continue
-            seen.add(child)
-            depth[id(j)] = d + (j.get("type") in _MOVABLE)
-            order.append(j)
-            stack.append((child, depth[id(j)]))
-    parent_joint = {j.find("child").get("link", ""): j for j in order}
-    for j in order:
-        moves_below[id(j)] = False
-    for j in order:  # mark every movable joint's ancestors
-        if j.get("type") not in _MOVABLE:
-            continue
-        link = j.find("parent").get("link", "")
-        while link in parent_joint and not moves_below[id(parent_joint[link])]:
-            moves_below[id(parent_joint[link])] = True
-            link = parent_joint[link].find("parent").get("link", "")
-    tips = [(j.find("child").get("link", ""), depth[id(j)]) for j in joints
-            if id(j) in depth and j.get("type") in _MOVABLE and not moves_below[id(j)]]
-    return root_link, tips
+        j = stack.pop()
+        if j.get("type") in _MOVABLE:
+            out.add(j.get("name", ""))
+        child = j.find("child")
+        stack.extend(below.get(child.get("link", "") if child is not None else "", []))
+    return out
+
+
+def urdf_branches(root: ET.Element) -> tuple[str, list[tuple[str, int]]]:
+    """:meth:`Robot.branches` of a URDF that :func:`_check_structure` accepted (a tree, so
+    every walk up ends at the root): its root link (the one that is no joint's child) and,
+    for each movable joint with no movable joint below it, its child link and the number of
+    movable joints on the path from the root to it, in file order."""
+    below, by_child = _tree(root)
+    links = [link.get("name", "") for link in root.findall("link")]
+    root_link = next((link for link in links if link not in by_child), links[0] if links else "")
+
+    def depth(link: str) -> int:
+        count = 0
+        while link in by_child:
+            j = by_child[link]
+            count += j.get("type") in _MOVABLE
+            link = j.find("parent").get("link", "")
+        return count
+
+    return root_link, [
+        (j.find("child").get("link", ""), depth(j.find("child").get("link", "")))
+        for j in root.findall("joint")
+        if j.get("type") in _MOVABLE and _moved_by(below, j) == {j.get("name", "")}]
 
 
 def _locked_set(root: ET.Element, where: str, pattern: str | None,
@@ -285,34 +292,16 @@ def _locked_set(root: ET.Element, where: str, pattern: str | None,
     * Always: a joint with ``<mimic>`` is never an independent DOF, so it is locked, with
       its drive joint and everything they move (a gripper's drive joint and knuckles).
     """
-    joints = root.findall("joint")
-    movable = {j.get("name", ""): j for j in joints if j.get("type") in _MOVABLE}
-    by_child = {j.find("child").get("link", ""): j for j in joints if j.find("child") is not None}
-    below: dict[str, list[ET.Element]] = {}
-    for j in joints:
-        parent = j.find("parent")
-        if parent is not None:
-            below.setdefault(parent.get("link", ""), []).append(j)
-
-    def moved_by(joint: ET.Element) -> set[str]:
-        """The joint itself and every movable joint in the subtree of its child link."""
-        out, stack = set(), [joint]
-        while stack:
-            j = stack.pop()
-            if j.get("type") in _MOVABLE:
-                out.add(j.get("name", ""))
-            child = j.find("child")
-            stack.extend(below.get(child.get("link", "") if child is not None else "", []))
-        return out
-
+    movable = {j.get("name", ""): j for j in root.findall("joint") if j.get("type") in _MOVABLE}
+    below, by_child = _tree(root)
     mimic: set[str] = set()
     for j in movable.values():
         m = j.find("mimic")
         if m is not None:
-            mimic |= moved_by(j)
+            mimic |= _moved_by(below, j)
             driver = movable.get(m.get("joint", ""))
             if driver is not None:
-                mimic |= moved_by(driver)
+                mimic |= _moved_by(below, driver)
     if chain is not None:
         links = {link.get("name", "") for link in root.findall("link")}
         for which, link in zip(("root", "tip"), chain, strict=True):
@@ -335,7 +324,7 @@ def _locked_set(root: ET.Element, where: str, pattern: str | None,
     if pattern:
         for name, j in movable.items():
             if re.search(pattern, name, re.IGNORECASE):
-                hand |= moved_by(j)
+                hand |= _moved_by(below, j)
         if not set(movable) - hand - mimic:
             hand = set()
     return hand | mimic
