@@ -98,10 +98,12 @@ def require_inertia(robot: Robot, M: NDArray, where: str) -> None:
                          "(mass, centre of mass, inertia) to the URDF")
     j = int(np.argmin(np.diag(M)))
     name = robot.joint_names[j]
+    # A tree (a humanoid, say) usually meant one of its arms: say so, with its --chain.
+    tree = robot.branch_note()
     raise RobotError(f"{robot.name}: the mass matrix is singular {where} (joint '{name}' moves "
                      f"almost no mass, M_jj = {M[j, j]:.3g}); give its child link a mass and "
                      f"inertia in the URDF, or lock the joint: --set 'robots.lock={{{name} = "
-                     "0.0}'")
+                     "0.0}'" + ("" if tree is None else f"; or: {tree}"))
 
 
 def mass_matrices(robot: Robot, q: NDArray) -> NDArray:

@@ -148,29 +148,18 @@ def _environment_warnings(scn: Scenario) -> list[str]:
 def _robot_warnings(scn: Scenario) -> list[str]:
     """A URDF whose movable joints branch (a humanoid, two arms, unlocked fingers) is
     controlled whole, as one arm: said once per arm (URDF and joints), with the ``--chain``
-    that keeps one branch (the one with the most joints), since one arm is usually what was
-    meant."""
-    import shlex
-
+    that keeps one branch (:meth:`~cdl_el.world.robots.Robot.branch_note`), since one arm
+    is usually what was meant."""
     out, seen = [], set()
     for robot in scn.robots:
         key = (str(robot.source), tuple(robot.joint_names))
         if key in seen:
             continue
         seen.add(key)
-        root, tips = robot.branches()
-        if len(tips) < 2:
-            continue
-        ends = ", ".join(tip for tip, _ in tips[:8]) + (f", ... ({len(tips)} in all)"
-                                                         if len(tips) > 8 else "")
-        longest = max(tips, key=lambda tip: tip[1])[0]
-        # parse_chain splits ROOT:TIP at its one colon: names with a colon cannot be given.
-        hint = (f", e.g. --chain {shlex.quote(f'{root}:{longest}')}"
-                if ":" not in root + longest else "")
-        out.append(f"{robot.name} ({robot.source.name}): its {robot.dof} joints form "
-                   f"{len(tips)} branches, ending at links {ends}; all of them were controlled "
-                   f"as one arm. For one branch pass --chain ROOT:TIP (robots.chain in a "
-                   f"config){hint}")
+        note = robot.branch_note()
+        if note is not None:
+            out.append(f"{robot.name} ({robot.source.name}) was controlled whole, as one "
+                       f"arm: {note}")
     return out
 
 

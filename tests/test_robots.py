@@ -242,7 +242,8 @@ def test_a_branched_urdf_run_warns_with_a_chain_that_works(tmp_path, capsys):
     err = capsys.readouterr().err
     warnings = json.loads((tmp_path / "whole" / "metrics.json").read_text())["warnings"]
     [warning] = [w for w in warnings if "branches" in w]
-    assert "(tree.urdf): its 5 joints form 2 branches, ending at links lb, rc" in warning
+    assert ("(tree.urdf) was controlled whole, as one arm: the URDF's 5 joints form 2 "
+            "branches, ending at links lb, rc") in warning
     assert err.count("form 2 branches") == 1
     chain = warning.split("e.g. --chain ")[1]
     assert chain == "base:rc"

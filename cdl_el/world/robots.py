@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import contextlib
 import re
+import shlex
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
 from functools import lru_cache
@@ -158,6 +159,21 @@ class Robot:
         link at its end and the movable joints from the root to it, in file order: one
         entry for an arm, several for a tree (a humanoid, two arms, unlocked fingers)."""
         return urdf_branches(ET.fromstring(self.urdf_text))
+
+    def branch_note(self) -> str | None:
+        """For a URDF whose movable joints branch: one clause saying so, with the
+        ``--chain`` that keeps the branch with the most joints (shell-quoted; left out for
+        link names with a colon, which ROOT:TIP cannot carry); None for one branch."""
+        root, tips = self.branches()
+        if len(tips) < 2:
+            return None
+        ends = ", ".join(tip for tip, _ in tips[:8]) + (f", ... ({len(tips)} in all)"
+                                                         if len(tips) > 8 else "")
+        longest = max(tips, key=lambda tip: tip[1])[0]
+        hint = (f", e.g. --chain {shlex.quote(f'{root}:{longest}')}"
+                if ":" not in root + longest else "")
+        return (f"the URDF's {self.dof} joints form {len(tips)} branches, ending at links "
+                f"{ends}; for one branch pass --chain ROOT:TIP (robots.chain in a config){hint}")
 
     def configuration(self, theta: np.ndarray) -> np.ndarray:
         """Pinocchio configuration (nq,) of joint coordinates theta (nv,) [rad or m]."""
