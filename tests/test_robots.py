@@ -260,3 +260,18 @@ def test_undeclared_namespace_prefix_is_read():
     text = _urdf(_joint("j1", "base", "a"), "a").replace(
         '<link name="a">', '<link name="a" drake:accepting_renamer="true">')
     assert load_urdf_text(text, "t.urdf").joint_names == ["j1"]
+
+
+def test_a_tree_refused_for_a_massless_joint_is_told_its_chain():
+    """The singular-mass-matrix refusal, which a humanoid URDF meets before any run, names
+    the branches and the --chain of the longest; an arm's refusal does not."""
+    from cdl_el.design import require_inertia
+
+    tree = load_urdf_text(_two_branch_tree(), "t.urdf")
+    with pytest.raises(RobotError, match=r"lock the joint: .*; or: the URDF's 5 joints form 2 "
+                                         r"branches.*e\.g\. --chain base:rc$"):
+        require_inertia(tree, np.diag([1.0, 1.0, 1.0, 1.0, 0.0]), "here")
+    arm = load_urdf_text(_two_branch_tree(), "t.urdf", chain=("base", "rc"))
+    with pytest.raises(RobotError) as refused:
+        require_inertia(arm, np.diag([1.0, 1.0, 0.0]), "here")
+    assert "--chain" not in str(refused.value) and "robots.lock" in str(refused.value)
