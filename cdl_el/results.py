@@ -163,6 +163,14 @@ def _robot_warnings(scn: Scenario) -> list[str]:
     return out
 
 
+def scenario_warnings(scn: Scenario) -> list[str]:
+    """The warnings a scenario earns before it runs (what the world was asked to do but
+    does not, an arm that is really a tree): the CLI prints them before the simulation, so
+    a long run of a humanoid is not waited through to learn it; they are in metrics.json's
+    ``warnings`` too, after the run's own (the communication's)."""
+    return _environment_warnings(scn) + _robot_warnings(scn)
+
+
 def _has_environment_term(scn: Scenario) -> bool:
     """The world adds something to the arm's air dynamics (space, water, friction)."""
     env = scn.environment
@@ -551,7 +559,7 @@ def evaluate(scn: Scenario, res: SimulationResult, mode: str) -> Evaluation:
         "events": events,
         "communication": communication,
         "warnings": ([communication["warning"]] if communication.get("warning") else [])
-                    + _environment_warnings(scn) + _robot_warnings(scn),
+                    + scenario_warnings(scn),
         "environment": {**scn.environment.describe(),
                         "torque_limit": cfg["controller"]["torque_limit"]},
         "consolidation": method,

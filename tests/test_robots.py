@@ -228,18 +228,29 @@ def test_branches_of_a_tree_and_of_an_arm():
         assert len(tips) == 1 and tips[0][1] == EXPECTED_DOF[name], (name, root, tips)
 
 
-def test_a_branched_urdf_run_warns_with_a_chain_that_works(tmp_path, capsys):
+def test_a_branched_urdf_run_warns_with_a_chain_that_works(tmp_path, capsys, monkeypatch):
     """A run of a URDF whose joints branch says so, once, in metrics.json and on stderr,
-    naming every branch's end and a --chain for the branch with the most joints; that
-    --chain, as printed, gives a run without the warning."""
+    before the simulation starts, naming every branch's end and a --chain for the branch
+    with the most joints; that --chain, as printed, gives a run without the warning."""
+    import cdl_el.api
     from cdl_el.app.cli import main
 
+    said_before_the_run = []
+    execute = cdl_el.api.execute
+
+    def spy(*args, **kwargs):
+        said_before_the_run.append(capsys.readouterr().err)
+        return execute(*args, **kwargs)
+
+    monkeypatch.setattr(cdl_el.api, "execute", spy)
     urdf = tmp_path / "tree.urdf"
     urdf.write_text(_two_branch_tree())
     common = ["--urdf", str(urdf), "--agents", "2", "--duration", "0.5", "--quiet",
               "--no-figures"]
     assert main([*common, "--out", str(tmp_path / "whole")]) == 0
-    err = capsys.readouterr().err
+    [before] = said_before_the_run
+    assert before.count("form 2 branches") == 1
+    err = before + capsys.readouterr().err
     warnings = json.loads((tmp_path / "whole" / "metrics.json").read_text())["warnings"]
     [warning] = [w for w in warnings if "branches" in w]
     assert ("(tree.urdf) was controlled whole, as one arm: the URDF's 5 joints form 2 "

@@ -171,12 +171,17 @@ def run(args: argparse.Namespace) -> int:
     if out.exists():
         raise ConfigError("--out", f"'{out}' already exists; choose another directory")
     checked = time.perf_counter()
-    from cdl_el.results import partial_path
+    from cdl_el.results import partial_path, scenario_warnings
     from cdl_el.scenario import build
 
     imported = time.perf_counter()
     scn = build(cfg)
     prepared = time.perf_counter() - imported + (checked - entered)
+    # Known before the run (an arm that is a tree, a world term that does nothing): said
+    # now, not after a run of minutes; the run's own warnings follow it.
+    said = scenario_warnings(scn)
+    for warning in said:
+        sys.stderr.write(f"cdl-el: warning: {warning}\n")
     monitor, server = _live_view(scn) if args.view else (None, None)
     with _StopFlag(partial=partial_path(out)) as stop:
         try:
@@ -203,7 +208,8 @@ def run(args: argparse.Namespace) -> int:
                 raise
             _silence_stdout()
     for warning in metrics.get("warnings", []):
-        sys.stderr.write(f"cdl-el: warning: {warning}\n")
+        if warning not in said:
+            sys.stderr.write(f"cdl-el: warning: {warning}\n")
     status = metrics["status"]
     if status == "diverged":
         sys.stderr.write(f"cdl-el: error: {metrics['message']}; partial results kept in "
