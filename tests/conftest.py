@@ -11,6 +11,13 @@ if os.environ.get("PYTEST_XDIST_WORKER"):
     # processes' spinning OpenBLAS workers on the same two cores slow both several fold.
     for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(_var, "1")
+    if int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1")) >= 2:
+        # Every core already runs a test: a run split over processes (the CLI's default on
+        # 2 cores) would gain no wall time, only cost CPU, as each process repeats layer 1
+        # and the loop's fixed work (+30-45 % for two arms of 7 DOF). Runs here take one
+        # process; the split itself is tested where it is set (test_shares.py, and
+        # CDL_EL_PROCESSES=2 in test_figures.py and test_faults.py).
+        os.environ.setdefault("CDL_EL_PROCESSES", "1")
 
 import numpy as np
 import pytest

@@ -51,8 +51,11 @@ def test_divergence_from_a_destabilising_gain(tmp_path, capsys):
 
 
 def _start(args: list[str], cwd: Path) -> tuple[subprocess.Popen, list[bytes]]:
+    """The CLI in a subprocess, in two processes as on a user's 2 cores (the suite's runs
+    take one): a Ctrl-C reaches the process integrating the other arms too."""
     proc = subprocess.Popen([sys.executable, "-m", "cdl_el.app.cli", *args], cwd=cwd,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            env={**os.environ, "CDL_EL_PROCESSES": "2"})
     chunks: list[bytes] = []
 
     def drain():
