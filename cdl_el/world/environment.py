@@ -222,14 +222,15 @@ def pinocchio_external_forces(model: pin.Model, data: pin.Data, q: NDArray, v: N
         R = placement.rotation
         p = placement.translation + R @ c
         twist = data.v[j]  # local frame
-        velocity = R @ (twist.linear + np.cross(twist.angular, c))
+        # pin.skew(a) @ b is a x b: np.cross costs ten times as much on 3-vectors.
+        velocity = R @ (twist.linear + pin.skew(twist.angular) @ c)
         volume, area = env.link_volume(mass)
         s = submerged_fraction(float(p[2]), env.surface)
         f_world = (-s * env.fluid_density * volume * g
                    - 0.5 * s * env.fluid_density * env.drag_coefficient * area
                    * np.linalg.norm(velocity) * velocity)
         f_local = R.T @ f_world
-        fext[j] = pin.Force(f_local, np.cross(c, f_local))
+        fext[j] = pin.Force(f_local, pin.skew(c) @ f_local)
     return fext
 
 
