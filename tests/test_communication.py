@@ -237,9 +237,12 @@ def test_estimator_figure_marks_graph_events(tmp_path):
     assert Path(run.path, "figures", "estimator_errors.png").is_file()
 
 
-def test_playback_greys_out_an_agent_cut_off(tmp_path):
-    """An agent the run reports cut off is drawn in the cut-off grey, its label says when;
-    the others keep their URDF colours."""
+def test_playback_greys_out_an_agent_from_when_it_was_cut_off(tmp_path):
+    """An agent the run reports cut off at t = 1 s keeps its URDF colours until then and is
+    greyed out from then on: posed at a record, its grey copy is shown from the first record
+    at or after 1 s; in the clip, a visibility key switches the two copies at the first frame
+    at or after 1 s and holds to the last frame; its label says when. The others keep their
+    colours throughout, with no switch."""
     from cdl_el.app.playback import CUT_OFF_COLOR, SceneBuilder, load_recording
 
     out = tmp_path / "run"
@@ -251,8 +254,16 @@ def test_playback_greys_out_an_agent_cut_off(tmp_path):
     rec = load_recording(out)
     assert rec.cut_off == {3: 1.0, 4: 1.0, 5: 1.0}
     colours: dict[str, list] = {}
+    visible: dict[str, bool] = {}
+    sent: list[dict] = []
+
+    class Window:
+        def send(self, command) -> None:
+            sent.append(command.lower())
 
     class Node:
+        window = Window()
+
         def __init__(self, path: str) -> None:
             self.path = path
 
@@ -267,12 +278,48 @@ def test_playback_greys_out_an_agent_cut_off(tmp_path):
 
         def set_transform(self, *_): pass
 
-        def set_property(self, *_): pass
+        def set_property(self, key, value) -> None:
+            if key == "visible":
+                visible[self.path] = value
 
-    SceneBuilder(Node(""), rec)
+    scene = SceneBuilder(Node(""), rec)
     grey = sum(int(round(255 * c)) << s for c, s in zip(CUT_OFF_COLOR[:3], (16, 8, 0),
                                                           strict=True))
-    arm3 = [c for p, c in colours.items() if p.startswith("/cdl/agent_3/")]
-    arm1 = [c for p, c in colours.items() if p.startswith("/cdl/agent_1/")]
-    assert arm3 and all(c[0] == grey for c in arm3)
-    assert arm1 and all(c[0] != grey for c in arm1)
+    names = [v.name for v in rec.arms[2].visuals]
+    arm3 = {name: colours[f"/cdl/agent_3/visuals/{name}/own"] for name in names}
+    arm1 = {name: colours[f"/cdl/agent_1/visuals/{name}"] for name in names}
+    assert arm3 == arm1 and all(c[0] != grey for c in arm1.values())
+    assert all(colours[f"/cdl/agent_3/visuals/{name}/cut"][0] == grey for name in names)
+    assert not any("/agent_1/" in p and p.endswith("/cut") for p in colours)
+
+    def greyed(agent: int) -> set[bool]:
+        base = f"/cdl/agent_{agent}/visuals/"
+        return {not visible[f"{base}{name}/own"] and visible[f"{base}{name}/cut"]
+                for name in names}
+
+    first = int(np.searchsorted(rec.t, 1.0 - 1e-9))
+    assert greyed(3) == {False}  # the builder shows record 0
+    scene.show(first)
+    assert greyed(3) == greyed(4) == {True}
+    scene.show(first - 1)
+    assert greyed(3) == {False}
+
+    scene.animate(0.0, 3.0, 25.0)
+    [command] = sent
+    t = rec.t[scene.samples]
+    frame = int(np.argmax(t >= 1.0 - 1e-9))
+    last = len(t) - 1
+    assert 0 < frame < last and t[frame - 1] < 1.0
+    switches = {a["path"]: a["clip"]["tracks"][0] for a in command["animations"]
+                if a["clip"]["tracks"][0]["name"] == ".visible"}
+    assert len(switches) == 2 * 3 * len(names)  # two copies of each visual of agents 3-5
+    for name in names:
+        base = f"/cdl/agent_3/visuals/{name}"
+        colour, cut = switches[f"{base}/own"], switches[f"{base}/cut"]
+        assert colour["type"] == cut["type"] == "boolean"
+        for track in (colour, cut):
+            times = track["times"]
+            times = np.frombuffer(times.data, np.float32) if hasattr(times, "data") else times
+            assert list(times) == [0, frame, last]
+        assert colour["values"] == [True, False, False] and cut["values"] == [False, True, True]
+    assert not any("/agent_1/" in p for p in switches)

@@ -383,6 +383,44 @@ def test_run_directory_without_trajectory(tmp_path, capsys):
     assert "no trajectory.npz" in capsys.readouterr().err
 
 
+CUT_COPIES_JS = """(t) => {
+  // Through the page's own animation mixer: agent 3's two copies of each visual at time t.
+  viewer.animator.play();
+  viewer.animator.pause();
+  viewer.animator.seek(t);
+  const visuals = viewer.scene_tree.children['meshcat'].children['cdl']
+      .children['agent_3'].children['visuals'].children;
+  return Object.values(visuals).map(v => [v.children['own'].object.visible,
+                                          v.children['cut'].object.visible]);
+}"""
+
+
+@pytest.mark.slow  # a real browser or server: the full suite
+def test_an_arm_turns_grey_when_it_is_cut_off_in_chromium(browser, tmp_path):
+    """Link 1->3 fails at 1 s and agents 3-5 are cut off for good: in the exported page,
+    the clip sought to 0.5 s shows agent 3 in its own colours (the grey copy hidden), and
+    sought to 2 s and to its end the grey copy instead: three.js's mixer plays the
+    visibility keys."""
+    from cdl_el.app.playback import export_html
+
+    out = tmp_path / "run"
+    assert main(["--duration", "3", "--out", str(out), "--quiet", "--no-figures", "--set",
+                 'events=[{t = 1.0, kind = "link_down", edge = [1, 3]}]', "--set",
+                 "graph.timeout=0.5"]) == 0
+    html = tmp_path / "cut.html"
+    export_html(out, html)
+    page = browser.new_page(viewport=VIEWPORT)
+    page.goto(html.as_uri())
+    page.wait_for_function("typeof viewer !== 'undefined' && viewer.animator.actions.length > 0",
+                           timeout=120000)
+    before = page.evaluate(CUT_COPIES_JS, 0.5)
+    assert before and all(c == [True, False] for c in before), before
+    for t in (2.0, 3.0):
+        after = page.evaluate(CUT_COPIES_JS, t)
+        assert len(after) == len(before) and all(c == [False, True] for c in after), (t, after)
+    page.close()
+
+
 # --- five UR5 arms over 20 s ---------------------------------------------------------------
 @pytest.fixture(scope="module")
 def ur5_page(tmp_path_factory) -> tuple[Path, Path, dict]:

@@ -550,11 +550,19 @@ class _SetAnimation:
     """meshcat's set_animation with each track's times and values as float32 arrays (what
     three.js's AnimationClip.parse reads), instead of one {time, value} map per key."""
 
-    def __init__(self, clips: list[tuple[str, np.ndarray, np.ndarray]], fps: float) -> None:
-        self.clips, self.fps = clips, fps
+    def __init__(self, clips: list[tuple[str, np.ndarray, np.ndarray]], fps: float,
+                 switches: list[tuple[str, list[int], list[bool]]] = ()) -> None:
+        self.clips, self.fps, self.switches = clips, fps, list(switches)
 
     def lower(self) -> dict:
         anims = []
+        for path, frames, shown in self.switches:
+            # three.js's BooleanKeyframeTrack: each value holds until the next key.
+            anims.append({"path": path, "clip": {"fps": float(self.fps), "name": "default",
+                                                 "tracks": [
+                {"name": ".visible", "type": "boolean",
+                 "times": _typed(np.asarray(frames, dtype=np.float32)),
+                 "values": [bool(v) for v in shown]}]}})
         for path, pos, quat in self.clips:
             times = np.arange(len(pos), dtype=np.float32)  # in frames (three.js: / fps)
             anims.append({"path": path, "clip": {"fps": float(self.fps), "name": "default",
@@ -580,23 +588,42 @@ class SceneBuilder:
         root = vis["cdl"]
         self._data = [(arm.model.createData(), pin.GeometryData(arm.visual_model))
                       for arm in rec.arms]
+        #: (agent, the time it was cut off [s], its visuals' names): arms drawn in their
+        #: colours until then and greyed out from then on (:meth:`show`, :meth:`animate`)
+        self._cut_at: list[tuple[int, float, list[str]]] = []
+
+        def drawn(v, color, ghost: bool):
+            material = _material(color, ghost)
+            if v.mesh is not None:
+                obj = SharedMesh(v.mesh, material, v.mesh.key not in sent)
+                sent.add(v.mesh.key)
+            else:
+                obj = mg.Mesh(v.shape, material)
+            if ghost:
+                obj = Tagged(obj, {"cdl_inflate": GHOST_INFLATE * rec.spacing})
+            return obj
+
         for k, arm in enumerate(rec.arms):
             cut = arm.agent in rec.cut_off
+            when = rec.cut_off.get(arm.agent)
             for prefix, ghost in (("agent", False), ("ghost", True)):
                 node = root[f"{prefix}_{arm.agent}"]
                 for v in arm.visuals:
-                    # An arm cut off from the leader is drawn greyed out.
-                    color = CUT_OFF_COLOR if cut and not ghost else v.color
-                    material = _material(color, ghost)
-                    if v.mesh is not None:
-                        obj = SharedMesh(v.mesh, material, v.mesh.key not in sent)
-                        sent.add(v.mesh.key)
+                    visual = node["visuals"][v.name]
+                    if cut and when is not None and not ghost:
+                        # Cut off at a time: two copies posed with the visual, in its colours
+                        # ("own") and grey ("cut"), one shown at a time. Groups, because the
+                        # clip's visibility keys must bind to nodes that set_object does not
+                        # replace (a viewer replaying the scene loads the clip first).
+                        visual["own"].set_object(drawn(v, v.color, False))
+                        visual["cut"].set_object(drawn(v, CUT_OFF_COLOR, False))
                     else:
-                        obj = mg.Mesh(v.shape, material)
-                    if ghost:
-                        obj = Tagged(obj, {"cdl_inflate": GHOST_INFLATE * rec.spacing})
-                    node["visuals"][v.name].set_object(obj)
+                        # One that never heard the leader is greyed out throughout.
+                        grey = cut and not ghost
+                        visual.set_object(drawn(v, CUT_OFF_COLOR if grey else v.color, ghost))
                 node.set_transform(base_offset(rec, k))
+            if cut and when is not None:
+                self._cut_at.append((arm.agent, float(when), [v.name for v in arm.visuals]))
             centre, w, h = rec.labels[k]
             label = root[f"label_{arm.agent}"]
             text = f"agent {arm.agent}"
@@ -632,8 +659,16 @@ class SceneBuilder:
         return gdata.oMg
 
     def show(self, sample: int, moving_only: bool = True) -> None:
-        """Pose every arm and ghost at record ``sample``."""
+        """Pose every arm and ghost at record ``sample``; an arm cut off from the leader by
+        then is shown greyed out."""
         self.show_state(self.rec.q[sample], self.rec.q_leader[sample], moving_only)
+        t = self.rec.t[sample]
+        root = self.vis["cdl"]
+        for agent, when, names in self._cut_at:
+            visuals, greyed = root[f"agent_{agent}"]["visuals"], bool(t >= when)
+            for name in names:
+                visuals[name]["own"].set_property("visible", not greyed)
+                visuals[name]["cut"].set_property("visible", greyed)
 
     def show_state(self, q: np.ndarray, q_ref: np.ndarray, moving_only: bool = True) -> None:
         """Pose every arm at q (N, n) and its ghost at the reference q_ref (n,)."""
@@ -678,7 +713,20 @@ class SceneBuilder:
                 for j, v in enumerate(moving):
                     path = root[f"{prefix}_{arm.agent}"]["visuals"][v.name].path.lower()
                     clips.append((path, pos[j], quat[j]))
-        self.vis.window.send(_SetAnimation(clips, fps if rate is None else rate))
+        # An arm cut off within the clip turns grey at the first frame at or after that time:
+        # keys at frame 0, that frame and the last (the clip's length, or three.js would end
+        # the track early and restore the visibility from before).
+        switches = []
+        last = len(samples) - 1
+        for agent, when, names in self._cut_at:
+            cut = min(int(np.searchsorted(t[samples], when - 1e-9)), last + 1)
+            frames = sorted({0, min(cut, last), last})
+            visuals = root[f"agent_{agent}"]["visuals"]
+            for name in names:
+                for copy, grey in (("own", False), ("cut", True)):
+                    switches.append((visuals[name][copy].path.lower(), frames,
+                                     [(f >= cut) == grey for f in frames]))
+        self.vis.window.send(_SetAnimation(clips, fps if rate is None else rate, switches))
         self.samples = samples
         self.anim_fps = fps
         return (len(samples) - 1) / (fps if rate is None else rate)
