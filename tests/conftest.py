@@ -15,8 +15,9 @@ if os.environ.get("PYTEST_XDIST_WORKER"):
         # Every core already runs a test: a run split over processes (the CLI's default on
         # 2 cores) would gain no wall time, only cost CPU, as each process repeats layer 1
         # and the loop's fixed work (+30-45 % for two arms of 7 DOF). Runs here take one
-        # process; the split itself is tested where it is set (test_shares.py, and
-        # CDL_EL_PROCESSES=2 in test_figures.py and test_faults.py).
+        # process, and so do their figures (no figure processes either). The split and the
+        # figure processes are tested where CDL_EL_PROCESSES is set: test_shares.py,
+        # test_figures.py, test_faults.py and test_cli.py's run in two processes.
         os.environ.setdefault("CDL_EL_PROCESSES", "1")
 
 import numpy as np

@@ -15,14 +15,20 @@ from cdl_el.results import TRAJECTORY_KEYS
 from cdl_el.world.planar_arm import PAPER_ARMS, planar_arm_urdf
 
 
-def test_short_run_writes_complete_run_directory(tmp_path):
+@pytest.mark.parametrize("processes", [1, 2])
+def test_short_run_writes_complete_run_directory(processes, tmp_path, monkeypatch):
     """config.toml, metrics.json, trajectory.npz (all keys, right shapes), learned models
-    and figures; the resolved config records versions and seed in metrics."""
+    and figures; the resolved config records versions and seed in metrics. In one process,
+    and in two as on a user's 2 cores (the rest of the suite runs in one, conftest.py): the
+    arms split, the record figures drawn while the other process finishes and rendered in
+    a process of their own."""
+    monkeypatch.setenv("CDL_EL_PROCESSES", str(processes))
     out = tmp_path / "run"
     assert main(["run", "--duration", "3", "--out", str(out), "--quiet"]) == 0
     assert (out / "config.toml").is_file()
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["status"] == "completed" and metrics["seed"] == 0
+    assert metrics["processes"] == processes
     assert "pin" in metrics["versions"] and metrics["versions"]["numpy"]
     with np.load(out / "trajectory.npz") as f:
         assert set(TRAJECTORY_KEYS) <= set(f.files)
@@ -41,6 +47,17 @@ def test_short_run_writes_complete_run_directory(tmp_path):
                        "fig4_joint_tracking.png", "fig5_weight_convergence.png",
                        "fig6_learned_dynamics.png"]
     assert not list(tmp_path.glob("*.partial*"))
+
+
+@pytest.mark.slow  # a real meshcat server
+def test_a_run_with_the_live_view_completes(tmp_path, capsys):
+    """``cdl-el run --view``: the meshcat server starts and its address is printed, the
+    scene follows the run, and the run completes."""
+    pytest.importorskip("meshcat")
+    out = tmp_path / "run"
+    assert main(["--duration", "0.5", "--view", "--no-figures", "--out", str(out)]) == 0
+    assert "meshcat: http://" in capsys.readouterr().out
+    assert json.loads((out / "metrics.json").read_text())["status"] == "completed"
 
 
 def test_urdf_and_agents_without_verb(tmp_path):

@@ -259,7 +259,7 @@ def test_a_branched_urdf_run_warns_with_a_chain_that_works(tmp_path, capsys, mon
     chain = warning.split("e.g. --chain ")[1]
     assert chain == "base:rc"
     assert main([*common, "--chain", chain, "--out", str(tmp_path / "one")]) == 0
-    assert "branches" not in capsys.readouterr().err
+    assert "branches" not in said_before_the_run[1] + capsys.readouterr().err
     metrics = json.loads((tmp_path / "one" / "metrics.json").read_text())
     assert not any("branches" in w for w in metrics["warnings"])
     assert len(metrics["agents"][0]["learned_H_relative_rms"]) == 3

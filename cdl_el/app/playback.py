@@ -16,7 +16,9 @@ with a rim of the ghost's colour; a legend in the page says which is which.
 
 Scene (meshcat paths): ``/cdl/agent_<i>`` (the arm, its visuals under ``visuals/``),
 ``/cdl/ghost_<i>`` (the reference), ``/cdl/label_<i>``. Every arm and ghost root carries the
-agent's base offset; the animation moves the visual nodes below it.
+agent's base offset; the animation moves the visual nodes below it. An arm cut off from the
+leader at a time has two copies of each visual, ``visuals/<name>/own`` (its colours) and
+``visuals/<name>/cut`` (grey), which the clip's visibility keys switch at that time.
 
 Size: a mesh is sent once (vertices float32, faces uint16 where they fit) and named by
 every other arm and ghost that uses it; keyframes are float32 arrays. The HTML export needs
@@ -55,6 +57,9 @@ from cdl_el.world.robots import example_robot_data_share
 BASE_SPACING = 1.2
 #: The colour of an arm cut off from the leader for good (RGBA): greyed out.
 CUT_OFF_COLOR = [0.62, 0.62, 0.62, 0.55]
+#: A record this close before an arm's cut-off time [s] is already drawn greyed out (records
+#: and the cut-off time are both multiples of the step, up to round-off).
+CUT_OFF_SLACK = 1e-9
 #: The ghost's colour and opacity (RGBA).
 GHOST_COLOR = [*GHOST_RGB, GHOST_OPACITY]
 #: Default camera: vertical field of view, elevation above the row [deg], margin (fraction
@@ -124,7 +129,7 @@ class Recording:
     #: per drawn arm: label centre (world) and its width and height [m]
     labels: list[tuple[np.ndarray, float, float]] = field(default_factory=list)
     #: agents the run reports cut off from the leader for good -> the time they last had a
-    #: path from it [s] (None: never); drawn greyed out
+    #: path from it [s] (None: never); drawn greyed out from then on (throughout for None)
     cut_off: dict[int, float | None] = field(default_factory=dict)
 
 
@@ -614,7 +619,9 @@ class SceneBuilder:
                         # Cut off at a time: two copies posed with the visual, in its colours
                         # ("own") and grey ("cut"), one shown at a time. Groups, because the
                         # clip's visibility keys must bind to nodes that set_object does not
-                        # replace (a viewer replaying the scene loads the clip first).
+                        # replace: a viewer replaying the scene (the server, the HTML export)
+                        # loads the clip first, and meshcat puts each object in a new child
+                        # "<object>" of its group, replacing any placeholder there.
                         visual["own"].set_object(drawn(v, v.color, False))
                         visual["cut"].set_object(drawn(v, CUT_OFF_COLOR, False))
                     else:
@@ -662,10 +669,12 @@ class SceneBuilder:
         """Pose every arm and ghost at record ``sample``; an arm cut off from the leader by
         then is shown greyed out."""
         self.show_state(self.rec.q[sample], self.rec.q_leader[sample], moving_only)
+        if not self._cut_at:
+            return  # also a live view's recording, which has no times yet
         t = self.rec.t[sample]
         root = self.vis["cdl"]
         for agent, when, names in self._cut_at:
-            visuals, greyed = root[f"agent_{agent}"]["visuals"], bool(t >= when)
+            visuals, greyed = root[f"agent_{agent}"]["visuals"], bool(t >= when - CUT_OFF_SLACK)
             for name in names:
                 visuals[name]["own"].set_property("visible", not greyed)
                 visuals[name]["cut"].set_property("visible", greyed)
@@ -719,7 +728,7 @@ class SceneBuilder:
         switches = []
         last = len(samples) - 1
         for agent, when, names in self._cut_at:
-            cut = min(int(np.searchsorted(t[samples], when - 1e-9)), last + 1)
+            cut = int(np.searchsorted(t[samples], when - CUT_OFF_SLACK))  # <= last + 1
             frames = sorted({0, min(cut, last), last})
             visuals = root[f"agent_{agent}"]["visuals"]
             for name in names:
