@@ -112,6 +112,31 @@ def test_split_with_events_noise_fluid_and_a_lossy_channel():
     assert _largest_difference(one, two) <= 1e-12
 
 
+def test_split_with_a_schedule_an_agent_outage_and_frozen_weights():
+    """A switching topology (two halves of the tree, 0.5 s each) with agent 1 down from 1 s
+    to 2 s, in 2 processes: the numbers of one; and frozen weights (what --reuse runs: given
+    What, no adaptation) likewise."""
+    scn = paper_scenario(
+        3.0, graph={"schedule": [{"edges": [[0, 1], [1, 2], [3, 4]], "dwell": 0.5},
+                                 {"edges": [[1, 3], [4, 5]], "dwell": 0.5}]},
+        events=[{"t": 1.0, "kind": "agent_down", "agent": 1},
+                {"t": 2.0, "kind": "agent_up", "agent": 1}])
+    one, two = _run(scn, 1), _run(scn, 2)
+    assert _largest_difference(one, two) == 0.0
+    sim = scn.config["simulation"]
+
+    def frozen(processes: int) -> SimulationResult:
+        channel = scn.channel()
+        return scn.closed_loop(W0=one.W_final, adapt=False).run(
+            sim["duration"], sim["dt"], scn.record_every, scn.window,
+            sim["divergence_bound"], timeline=scn.timeline(channel), channel=channel,
+            processes=processes)
+
+    a, b = frozen(1), frozen(2)
+    assert np.array_equal(a.W_final, one.W_final)  # frozen: What never moved
+    assert _largest_difference(a, b) == 0.0
+
+
 def test_a_divergence_in_another_process_stops_the_run_where_one_process_would():
     """Agent 3 (in the second process) diverges: the run ends "diverged" at the same step,
     with the same records and message as in one process."""
