@@ -206,7 +206,7 @@ def console_progress() -> Callable[[float, float], None]:
         bar = state.get("bar")
         if bar is None:
             bar = state["bar"] = tqdm(total=round(duration, 6), unit="s sim",
-                                      bar_format="{l_bar}{bar}| {n:.1f}/{total:.0f} s "
+                                      bar_format="{l_bar}{bar}| {n:.1f}/{total:g} s "
                                                  "[{elapsed}<{remaining}]")
             state["last"] = 0.0
         if t - state["last"] >= duration / 200 or t >= duration - 1e-9:

@@ -49,6 +49,19 @@ def test_short_run_writes_complete_run_directory(processes, tmp_path, monkeypatc
     assert not list(tmp_path.glob("*.partial*"))
 
 
+def test_progress_bar_shows_the_simulated_duration(capsys):
+    """The progress bar's total is the run's duration as given: 0.5 s shows "/0.5 s", not
+    a rounded "/0 s"; 300 s shows "/300 s"."""
+    from cdl_el.api import console_progress
+
+    for duration in (0.5, 300.0):
+        progress = console_progress()
+        for t in (duration / 2, duration):
+            progress(t, duration)
+        err = capsys.readouterr().err
+        assert f"{duration / 2:.1f}/{duration:g} s" in err and f"/{duration:g} s" in err, err
+
+
 @pytest.mark.slow  # a real meshcat server
 def test_a_run_with_the_live_view_completes(tmp_path, capsys):
     """``cdl-el run --view``: the meshcat server starts and its address is printed, the
