@@ -59,7 +59,7 @@ def test_progress_bar_shows_the_simulated_duration(capsys):
         for t in (duration / 2, duration):
             progress(t, duration)
         err = capsys.readouterr().err
-        assert f"{duration / 2:.1f}/{duration:g} s" in err and f"/{duration:g} s" in err, err
+        assert f"{duration:.1f}/{duration:g} s" in err, err  # the bar at its end
 
 
 @pytest.mark.slow  # a real meshcat server
