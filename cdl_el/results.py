@@ -588,8 +588,9 @@ def verdict(scn: Scenario, res: SimulationResult, track: NDArray, after: NDArray
 
     The message names the worst agent and joint, and the likely cause, from what the run
     recorded: an estimator that never settled, a network that ran out of neurons (the arm
-    left the orbit), an error that was still shrinking at the end (too short), or a steady
-    error (feedback too weak to hold the arm until the network has learned).
+    left the orbit), an error back within the tolerance at the end after leaving it again
+    once it had been within (bursts), or without (too short), or a steady error (feedback
+    too weak to hold the arm until the network has learned).
     """
     cfg = scn.config
     tol = cfg["metrics"]["tolerance"]
@@ -614,6 +615,16 @@ def verdict(scn: Scenario, res: SimulationResult, track: NDArray, after: NDArray
     elif entry["estimator_settling_time"] is None:
         cause = ("its estimator never settled on the leader (check graph.edges and "
                  "estimator.beta1/beta2)")
+    elif end_error <= tol and (burst := _burst(res.t[after], track[after, i], tol)):
+        # Within the tolerance, then far out of it again: not a transient slow to end.
+        within, when, peak = burst
+        cause = (f"the error was back to {end_error:.3g} rad at the end, but after being "
+                 f"within the tolerance at t = {within:g} s it rose again to {peak:.3g} rad "
+                 f"at t = {when:g} s: a burst, not a slow transient; ")
+        cause += (f"its network is full ({net.max_neurons} neurons), so parts of the orbit "
+                  "may have none: try a larger network.max_neurons" if full else
+                  f"try a larger controller.K on joint {j + 1} (now {K:.3g}) or "
+                  "controller.sigma")
     elif end_error <= tol:
         cause = (f"the error was back to {end_error:.3g} rad at the end: a slow transient; "
                  "run longer or raise metrics.transient")
@@ -628,6 +639,19 @@ def verdict(scn: Scenario, res: SimulationResult, track: NDArray, after: NDArray
         f"not converged: agent {i + 1}'s tracking error reached {worst[i]:.3g} rad after "
         f"t = {res.t[np.argmax(after)]:g} s (tolerance metrics.tolerance = {tol:g}), worst "
         f"on joint {j + 1} '{joint}'; likely cause: {cause}")
+
+
+def _burst(t: NDArray, error: NDArray, tol: float) -> tuple[float, float, float] | None:
+    """(when ``error`` first came within ``tol`` [s], when it peaked after that [s], that
+    peak [rad]) if that later peak exceeds twice the tolerance, else None: one agent's error
+    over the judged records. A transient still dying out oscillates about the tolerance
+    (the error's norm varies over the orbit's period), but does not climb far above it."""
+    inside = np.nonzero(error <= tol)[0]
+    if not inside.size:
+        return None
+    first = int(inside[0])
+    k = first + int(np.argmax(error[first:]))
+    return (float(t[first]), float(t[k]), float(error[k])) if error[k] > 2 * tol else None
 
 
 def partial_path(out: Path) -> Path:

@@ -63,3 +63,31 @@ def test_refused_step_prints_fixes_that_work(tmp_path, capsys):
         assert row["tracking_last_third"] <= BARS["tracking"]
         assert row["vector_max"] <= BARS["vector"], row["agents"]
         assert row["loaded_max"] is None or row["loaded_max"] <= BARS["loaded"], row["agents"]
+
+
+def test_a_burst_after_tracking_is_not_called_a_slow_transient():
+    """One agent's error within the tolerance, then far above it, then back within it at
+    the end (the bursts a 10-joint iCub chain showed): the verdict names when it was
+    within, the burst's time and peak, and does not advise running longer; an error that
+    only shrinks into the tolerance by the end is still a slow transient."""
+    import numpy as np
+    from conftest import paper_scenario
+
+    from cdl_el.results import verdict
+
+    scn = paper_scenario(1.0)
+    res = scn.closed_loop().run(1.0, 1e-3, 10)
+    tol = scn.config["metrics"]["tolerance"]
+    after = res.t >= 0.2 - 1e-9
+    agents = [{"estimator_settling_time": 0.1, "active_neurons": 256}] * scn.N
+    track = np.full((len(res.t), scn.N), 0.2 * tol)
+    k = len(res.t) // 2
+    track[k, 2] = 6 * tol
+    status, message = verdict(scn, res, track, after, agents)
+    assert status == "not_converged" and "agent 3's" in message
+    assert (f"within the tolerance at t = {res.t[np.argmax(after)]:g} s it rose again to "
+            f"{6 * tol:.3g} rad at t = {res.t[k]:g} s: a burst, not a slow transient") in message
+    assert "run longer" not in message and "controller.K on joint" in message
+    track[:, 2] = np.linspace(6 * tol, 0.5 * tol, len(res.t))
+    status, message = verdict(scn, res, track, after, agents)
+    assert status == "not_converged" and "a slow transient; run longer" in message
