@@ -621,10 +621,10 @@ def verdict(scn: Scenario, res: SimulationResult, track: NDArray, after: NDArray
         cause = (f"the error was back to {end_error:.3g} rad at the end, but after being "
                  f"within the tolerance at t = {within:g} s it rose again to {peak:.3g} rad "
                  f"at t = {when:g} s: a burst, not a slow transient; ")
-        cause += (f"its network is full ({net.max_neurons} neurons), so parts of the orbit "
-                  "may have none: try a larger network.max_neurons" if full else
-                  f"try a larger controller.K on joint {j + 1} (now {K:.3g}) or "
-                  "controller.sigma")
+        # Not a full network's doing on the case that showed it: iCubGenova03's chain burst
+        # as much with 3000 neurons (none full) as with 1000 (all full).
+        cause += (f"try a larger controller.K on joint {j + 1} (now {K:.3g})"
+                  + (f"; its network is full ({net.max_neurons} neurons)" if full else ""))
     elif end_error <= tol:
         cause = (f"the error was back to {end_error:.3g} rad at the end: a slow transient; "
                  "run longer or raise metrics.transient")

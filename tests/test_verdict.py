@@ -87,7 +87,7 @@ def test_a_burst_after_tracking_is_not_called_a_slow_transient():
     assert status == "not_converged" and "agent 3's" in message
     assert (f"within the tolerance at t = {res.t[np.argmax(after)]:g} s it rose again to "
             f"{6 * tol:.3g} rad at t = {res.t[k]:g} s: a burst, not a slow transient") in message
-    assert "run longer" not in message and "controller.K on joint" in message
+    assert "run longer" not in message and "try a larger controller.K on joint" in message
     track[:, 2] = np.linspace(6 * tol, 0.5 * tol, len(res.t))
     status, message = verdict(scn, res, track, after, agents)
     assert status == "not_converged" and "a slow transient; run longer" in message
