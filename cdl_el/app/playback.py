@@ -593,9 +593,10 @@ class SceneBuilder:
         root = vis["cdl"]
         self._data = [(arm.model.createData(), pin.GeometryData(arm.visual_model))
                       for arm in rec.arms]
-        #: (agent, the time it was cut off [s], its visuals' names): arms drawn in their
-        #: colours until then and greyed out from then on (:meth:`show`, :meth:`animate`)
-        self._cut_at: list[tuple[int, float, list[str]]] = []
+        #: (the time an arm was cut off [s], its visuals' two copies (own, cut)): arms
+        #: drawn in their colours until then and greyed out from then on (:meth:`show`,
+        #: :meth:`animate` switch the copies)
+        self._cut_at: list[tuple[float, list[tuple]]] = []
 
         def drawn(v, color, ghost: bool):
             material = _material(color, ghost)
@@ -611,6 +612,7 @@ class SceneBuilder:
         for k, arm in enumerate(rec.arms):
             cut = arm.agent in rec.cut_off
             when = rec.cut_off.get(arm.agent)
+            copies = []
             for prefix, ghost in (("agent", False), ("ghost", True)):
                 node = root[f"{prefix}_{arm.agent}"]
                 for v in arm.visuals:
@@ -622,15 +624,17 @@ class SceneBuilder:
                         # replace: a viewer replaying the scene (the server, the HTML export)
                         # loads the clip first, and meshcat puts each object in a new child
                         # "<object>" of its group, replacing any placeholder there.
-                        visual["own"].set_object(drawn(v, v.color, False))
-                        visual["cut"].set_object(drawn(v, CUT_OFF_COLOR, False))
+                        own, grey_copy = visual["own"], visual["cut"]
+                        own.set_object(drawn(v, v.color, False))
+                        grey_copy.set_object(drawn(v, CUT_OFF_COLOR, False))
+                        copies.append((own, grey_copy))
                     else:
                         # One that never heard the leader is greyed out throughout.
                         grey = cut and not ghost
                         visual.set_object(drawn(v, CUT_OFF_COLOR if grey else v.color, ghost))
                 node.set_transform(base_offset(rec, k))
-            if cut and when is not None:
-                self._cut_at.append((arm.agent, float(when), [v.name for v in arm.visuals]))
+            if copies:
+                self._cut_at.append((float(when), copies))
             centre, w, h = rec.labels[k]
             label = root[f"label_{arm.agent}"]
             text = f"agent {arm.agent}"
@@ -672,12 +676,11 @@ class SceneBuilder:
         if not self._cut_at:
             return  # also a live view's recording, which has no times yet
         t = self.rec.t[sample]
-        root = self.vis["cdl"]
-        for agent, when, names in self._cut_at:
-            visuals, greyed = root[f"agent_{agent}"]["visuals"], bool(t >= when - CUT_OFF_SLACK)
-            for name in names:
-                visuals[name]["own"].set_property("visible", not greyed)
-                visuals[name]["cut"].set_property("visible", greyed)
+        for when, copies in self._cut_at:
+            greyed = bool(t >= when - CUT_OFF_SLACK)
+            for own, grey_copy in copies:
+                own.set_property("visible", not greyed)
+                grey_copy.set_property("visible", greyed)
 
     def show_state(self, q: np.ndarray, q_ref: np.ndarray, moving_only: bool = True) -> None:
         """Pose every arm at q (N, n) and its ghost at the reference q_ref (n,)."""
@@ -727,13 +730,12 @@ class SceneBuilder:
         # the track early and restore the visibility from before).
         switches = []
         last = len(samples) - 1
-        for agent, when, names in self._cut_at:
+        for when, copies in self._cut_at:
             cut = int(np.searchsorted(t[samples], when - CUT_OFF_SLACK))  # <= last + 1
             frames = sorted({0, min(cut, last), last})
-            visuals = root[f"agent_{agent}"]["visuals"]
-            for name in names:
-                for copy, grey in (("own", False), ("cut", True)):
-                    switches.append((visuals[name][copy].path.lower(), frames,
+            for pair in copies:
+                for node, grey in zip(pair, (False, True), strict=True):
+                    switches.append((node.path.lower(), frames,
                                      [(f >= cut) == grey for f in frames]))
         self.vis.window.send(_SetAnimation(clips, fps if rate is None else rate, switches))
         self.samples = samples
