@@ -22,7 +22,8 @@ magnitude; K roughly proportional to the joint's inertia works on every arm trie
   ``K_j (M^-1)_jj`` makes that mode too fast (a light wrist, coupled joints) are softened
   one at a time (:func:`soften_gains`), never the whole arm uniformly and never below
   ``hold_j = tau_j / (lambda HOLD_DROOP)``, so the shoulders keep the stiffness that holds
-  the arm up; where that is not enough, the step shrinks.
+  the arm up; where that is not enough, the step shrinks, and the joints are softened only
+  as far as that smaller step needs.
 * **Filter** ``lambda = min(LAMBDA, BANDWIDTH / 10)`` [1/s]: ``e`` follows ``r`` an order of
   magnitude slower than ``r`` follows ``K``.
 * **Adaptation** ``Gamma_j = gamma K_j`` with ``gamma = LEARNING_RATE / <|S|^2>`` (the mean
@@ -240,11 +241,12 @@ def design_feedback(robots: list[Robot], orbit: tuple[NDArray, NDArray, NDArray]
 
     ``K_j = max(BANDWIDTH * Mbar_jj, tau_j / (lambda DROOP))`` over the orbit's poses (and
     over the distinct nominal arms, when the agents are different URDFs). Where RK4 could
-    not resolve the
-    fastest mode at :data:`MAX_DT` with the design margin, the stiffest joints are softened
-    (:func:`soften_gains`) rather than the step shrunk by orders of magnitude: the shoulders
-    keep their K, and what is lost is wrist bandwidth. The step is then the largest whole
-    divisor of the record period (at most :data:`MAX_DT`) within the margin.
+    not resolve the fastest mode at :data:`MAX_DT` with the design margin, the stiffest
+    joints are softened (:func:`soften_gains`, never below the hold gains) rather than the
+    step shrunk by orders of magnitude: the shoulders keep their K, and what is lost is
+    wrist bandwidth. The step is the largest candidate (:func:`step_candidates`) at which
+    the gains softened *for that step* keep ``h * rate`` within the margin; if none does,
+    the smallest, with the gains softened for it.
     """
     idx = orbit_indices(len(orbit[0]))
     q, dq, ddq = (np.asarray(a)[idx] for a in orbit)
@@ -264,10 +266,19 @@ def design_feedback(robots: list[Robot], orbit: tuple[NDArray, NDArray, NDArray]
     floor = 1e-6 * inertial  # a joint that needs no torque on the orbit
     K = stiffen_gains(np.maximum(inertial, tau / (lam * DROOP)), lam, G)
     hold = stiffen_gains(np.maximum(tau / (lam * HOLD_DROOP), floor), lam, G)
-    soft = np.maximum(soften_gains(K, M_inv, RK4_DESIGN_MARGIN / MAX_DT), hold)
-    rate = feedback_rate(soft, M_inv)
-    dt = largest_stable_step(rate, record_period)
-    return soft, (MIN_DT if dt is None else dt), rate
+    # Soften for the step that will be used, not for MAX_DT: where the step must shrink
+    # anyway (the hold gains alone are too fast for 1 ms), a smaller step resolves a stiffer
+    # arm, and the wrists keep the K that bounds their droop by DROOP rather than
+    # HOLD_DROOP (iCub's 10-joint chain: wrist K at their hold values for 1 ms, but the step
+    # was 0.1 ms regardless; held that softly, the wrists' errors burst whenever the
+    # network's estimate lagged). Arms that run at MAX_DT are designed as before.
+    steps = step_candidates(record_period)
+    for h in steps:
+        soft = np.maximum(soften_gains(K, M_inv, RK4_DESIGN_MARGIN / h), hold)
+        rate = feedback_rate(soft, M_inv)
+        if h * rate <= RK4_DESIGN_MARGIN:
+            return soft, h, rate
+    return soft, steps[-1] if steps else MIN_DT, rate
 
 
 def design_adaptation(K: NDArray, mean_feature_norm2: float) -> tuple[NDArray, NDArray]:

@@ -53,7 +53,7 @@ def test_step_candidates_divide_the_record_period():
     assert design.step_candidates(0.0007)[0] == pytest.approx(0.0007)
 
 
-@pytest.mark.parametrize("name", ["ur5", "panda", "so101"])
+@pytest.mark.parametrize("name", ["ur5", "panda", "so101", "kinova"])
 def test_designed_gains_follow_the_rules(name):
     """K_j = max(BANDWIDTH * mean-orbit M_jj, max-orbit |RNEA_j| / (lambda DROOP)) (CRBA and
     RNEA of the nominal arm), unless softened for RK4, which leaves at least half the joints
@@ -83,6 +83,23 @@ def test_designed_gains_follow_the_rules(name):
     assert dt * design.feedback_rate(K, np.linalg.inv(M)) <= design.RK4_DESIGN_MARGIN * 1.01
     np.testing.assert_array_equal(scn.gains.K, K)
     assert scn.config["estimator"]["initial"] == "own_position"
+
+
+def test_a_shrunk_step_softens_only_as_far_as_it_needs():
+    """Kinova's hold gains are too fast for 1 ms, so its step shrinks; the joints are then
+    softened for that step, not for 1 ms: the fastest mode (CRBA of the nominal arm) uses at
+    least 3/4 of RK4's design margin at the designed step (before: 0.56, with the gains
+    softened for 1 ms)."""
+    scn = build(_arm_cfg("kinova"))
+    dt = scn.config["simulation"]["dt"]
+    assert dt < design.MAX_DT
+    robot = load_robot("kinova")
+    t = np.linspace(0, scn.leader.slowest_period, 720)
+    q = scn.leader.reference(scn.leader.state(t))[0][design.orbit_indices(720)]
+    M_inv = np.linalg.inv(np.stack([_crba(robot, qk) for qk in q]))
+    K = np.asarray(scn.config["controller"]["K"])
+    rate = design.feedback_rate(K, M_inv)
+    assert 0.75 * design.RK4_DESIGN_MARGIN <= dt * rate <= design.RK4_DESIGN_MARGIN * 1.01
 
 
 def test_explicit_values_win():
