@@ -167,16 +167,6 @@ def step_candidates(record_period: float, largest: float = MAX_DT,
     return short or out
 
 
-def largest_stable_step(rate: float, record_period: float,
-                        margin: float = RK4_DESIGN_MARGIN) -> float | None:
-    """The largest whole divisor of the record period with step * rate <= margin, or None
-    if even the smallest candidate (:data:`MIN_DT`) is too large."""
-    for h in step_candidates(record_period):
-        if h * rate <= margin:
-            return h
-    return None
-
-
 def orbit_indices(samples: int, count: int = 48) -> NDArray:
     """About ``count`` indices evenly spread over ``samples`` orbit samples."""
     return np.unique(np.linspace(0, samples - 1, count).round().astype(int))
@@ -272,13 +262,12 @@ def design_feedback(robots: list[Robot], orbit: tuple[NDArray, NDArray, NDArray]
     # HOLD_DROOP (iCub's 10-joint chain: wrist K at their hold values for 1 ms, but the step
     # was 0.1 ms regardless; held that softly, the wrists' errors burst whenever the
     # network's estimate lagged). Arms that run at MAX_DT are designed as before.
-    steps = step_candidates(record_period)
-    for h in steps:
+    for h in step_candidates(record_period) or [MIN_DT]:
         soft = np.maximum(soften_gains(K, M_inv, RK4_DESIGN_MARGIN / h), hold)
         rate = feedback_rate(soft, M_inv)
         if h * rate <= RK4_DESIGN_MARGIN:
-            return soft, h, rate
-    return soft, steps[-1] if steps else MIN_DT, rate
+            break
+    return soft, h, rate
 
 
 def design_adaptation(K: NDArray, mean_feature_norm2: float) -> tuple[NDArray, NDArray]:
@@ -349,7 +338,6 @@ __all__ = [
     "design_lambda",
     "feedback_rate",
     "gravity_stiffness",
-    "largest_stable_step",
     "leader_amplitude",
     "mass_matrices",
     "mean_feature_norm2",

@@ -41,14 +41,11 @@ def test_soften_gains_lowers_only_the_stiff_joints():
 
 def test_step_candidates_divide_the_record_period():
     """Every candidate step is a whole divisor of the record period, at most 1 ms, a short
-    decimal a user would type (two significant digits), largest first; the stable step is
-    the largest candidate within the margin."""
+    decimal a user would type (two significant digits), largest first."""
     steps = design.step_candidates(0.01)
     assert steps == [1e-3, 5e-4, 4e-4, 2.5e-4, 2e-4, 1e-4]
     for h in steps:
         assert abs(0.01 / h - round(0.01 / h)) < 1e-9
-    assert design.largest_stable_step(1450.0, 0.01) == 5e-4
-    assert design.largest_stable_step(1e9, 0.01) is None
     # A record period with no short divisor in range still gets every whole divisor.
     assert design.step_candidates(0.0007)[0] == pytest.approx(0.0007)
 
