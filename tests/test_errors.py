@@ -6,6 +6,7 @@ table stays fast, and stderr is captured.
 
 from __future__ import annotations
 
+import re
 import shutil
 from collections.abc import Callable
 from pathlib import Path
@@ -133,6 +134,14 @@ CASES: list[tuple[str, Callable[[Path, Path], list[str]], str]] = [
      "Pinocchio cannot build"),
     ("urdf-no-joint", lambda t, r: ["--urdf", with_urdf(t, FIXED_ONLY_URDF), "--agents", "2"],
      "no movable joint"),
+    # armar's armar6.urdf (PyPI) ships rpy="1.5707963, 1.3089969 1.5707963".
+    ("urdf-comma-in-vector", lambda t, r: ["--urdf", with_urdf(t, ONE_DOF_URDF.replace(
+        '<axis xyz="0 -1 0"/>', '<axis xyz="0, -1, 0"/>'))], 'write xyz="0 -1 0"'),
+    ("urdf-revolute-without-limit", lambda t, r: ["--urdf", with_urdf(t, re.sub(
+        "<limit[^>]*>", "", ONE_DOF_URDF))], "is revolute but has no <limit>"),
+    # Only urdfdom sees this one; its message, not Pinocchio's "not a valid URDF model".
+    ("urdf-unknown-joint-type", lambda t, r: ["--urdf", with_urdf(t, ONE_DOF_URDF.replace(
+        'type="revolute"', 'type="revolving"'))], "no known type [revolving]"),
     ("urdf-massless-link", lambda t, r: ["--urdf", with_urdf(t, MASSLESS_LINK_URDF)],
      "mass matrix is singular"),
     ("dof-mismatch-agents", lambda t, r: [write_config(t, lambda c: c["robots"]["urdf"].__setitem__(
@@ -169,13 +178,15 @@ CASES: list[tuple[str, Callable[[Path, Path], list[str]], str]] = [
 
 
 @pytest.mark.parametrize("case", CASES, ids=[c[0] for c in CASES])
-def test_bad_input(case, tmp_path, short_run, capsys):
-    """Exit code 2, the key phrase on one stderr line, no traceback, no run directory."""
+def test_bad_input(case, tmp_path, short_run, capfd):
+    """Exit code 2, the key phrase on one stderr line (also counting what C++ code such as
+    urdfdom writes to the process's stderr), no traceback, no run directory."""
     _, build_args, phrase = case
     argv = build_args(tmp_path, short_run)
     out = tmp_path / "out"
+    capfd.readouterr()
     code = main([*argv, "--out", str(out), "--duration", "1", "--quiet"])
-    err = capsys.readouterr().err
+    err = capfd.readouterr().err
     assert code == 2, err
     lines = err.strip().splitlines()
     assert len(lines) == 1, err

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pinocchio as pin
@@ -95,6 +96,41 @@ def test_floating_base_and_closed_chain_are_refused():
                  + _joint("xz", "x", "z"), "a x y z")
     with pytest.raises(RobotError, match="loop through link"):
         load_urdf_text(loop, "l.urdf")
+
+
+PENDULUM = """<robot name="p"><link name="base"/>
+  <link name="rod"><inertial><origin xyz="0.25 0 0" rpy="0 0 0"/><mass value="1"/>
+    <inertia ixx="1e-4" ixy="0" ixz="0" iyy="0.02" iyz="0" izz="0.02"/></inertial></link>
+  <joint name="j" type="revolute"><parent link="base"/><child link="rod"/>
+    <axis xyz="0 -1 0"/><limit lower="-2" upper="2" effort="10" velocity="10"/></joint>
+</robot>"""
+
+
+@pytest.mark.parametrize(("broken", "phrase"), [
+    (PENDULUM.replace('rpy="0 0 0"', 'rpy="0, 0, 0"'), "link 'rod' has <origin rpy="),
+    (PENDULUM.replace('<axis xyz="0 -1 0"/>', '<axis xyz="0,-1,0"/>'), "joint 'j' has <axis"),
+    (PENDULUM.replace('izz="0.02"', 'izz="0.02,"'), "<inertia izz="),
+    (PENDULUM.replace('<limit lower="-2" upper="2" effort="10" velocity="10"/>', ""),
+     "joint 'j' is revolute but has no <limit>"),
+    (PENDULUM.replace(' effort="10"', ""), "a <limit> without effort"),
+])
+def test_a_urdf_slip_is_named_with_a_fix_that_loads(broken, phrase):
+    """A vector written with commas, or a revolute joint without the limits URDF requires
+    (which urdfdom refuses with a message Pinocchio drops): the error names the element,
+    and the XML it says to write, pasted in place of the element, loads."""
+    with pytest.raises(RobotError, match=re.escape(phrase)) as err:
+        load_urdf_text(broken, "p.urdf")
+    message = str(err.value)
+    fix = re.search(r"write (<limit[^>]*/>|(\w+)=\"([^\"]*)\")", message)
+    assert fix is not None, message
+    if fix.group(1).startswith("<limit"):
+        fixed = re.sub(r"<limit[^>]*/>", "", broken).replace(
+            '<axis xyz="0 -1 0"/>', '<axis xyz="0 -1 0"/>' + fix.group(1))
+    else:
+        attr, value = fix.group(2), fix.group(3)
+        fixed = re.sub(rf'{attr}="[^"]*,[^"]*"', f'{attr}="{value}"', broken)
+    robot = load_urdf_text(fixed, "p.urdf")
+    assert robot.dof == 1
 
 
 def test_unknown_robot_and_unknown_locked_joint():

@@ -16,8 +16,11 @@ package. The learner never imports this module.
 from __future__ import annotations
 
 import contextlib
+import os
 import re
 import shlex
+import sys
+import tempfile
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
 from functools import lru_cache
@@ -211,7 +214,8 @@ class Robot:
 
 
 def _check_structure(root: ET.Element, where: str) -> None:
-    """Refuse floating bases and closed chains before Pinocchio sees the file."""
+    """Refuse floating bases, closed chains and joints without the limits URDF requires,
+    before Pinocchio sees the file."""
     children: dict[str, str] = {}
     parent_of: dict[str, str] = {}  # child link -> parent link
     for joint in root.findall("joint"):
@@ -220,6 +224,20 @@ def _check_structure(root: ET.Element, where: str) -> None:
         if jtype in ("floating", "planar"):
             raise RobotError(f"{where}: joint '{jname}' is {jtype}; only fixed-base arms are "
                              "supported (remove the floating joint or fix the base)")
+        limit = joint.find("limit")
+        if jtype in ("revolute", "prismatic") and (
+                limit is None or limit.get("effort") is None or limit.get("velocity") is None):
+            # urdfdom refuses these with a message Pinocchio does not pass on.
+            unit = "rad" if jtype == "revolute" else "m"
+            got = "no <limit>" if limit is None else "a <limit> without " + " and ".join(
+                a for a in ("effort", "velocity") if limit.get(a) is None)
+            lo, hi = ((limit.get("lower", "-3.14"), limit.get("upper", "3.14"))
+                      if limit is not None else ("-3.14", "3.14"))
+            raise RobotError(
+                f"{where}: joint '{jname}' is {jtype} but has {got}, which URDF requires; "
+                f"write <limit lower=\"{lo}\" upper=\"{hi}\" effort=\"0\" velocity=\"0\"/> "
+                f"in it (its range in {unit}; 0: no effort or speed limit)"
+                + (", or make it type=\"continuous\"" if jtype == "revolute" else ""))
         child = joint.find("child")
         if child is not None:
             link = child.get("link", "")
@@ -241,6 +259,52 @@ def _check_structure(root: ET.Element, where: str) -> None:
                                  "closed chain); only serial/tree arms are supported")
             seen.add(link)
             link = parent_of[link]
+
+
+#: The numeric attributes urdfdom parses (tag -> attribute -> how many numbers): a value
+#: it cannot read makes it print "Error: ..." on the C++ stderr and Pinocchio raise a bare
+#: "not a valid URDF model", naming neither the element nor the fix.
+_NUMBERS = {
+    "origin": {"xyz": 3, "rpy": 3},
+    "axis": {"xyz": 3},
+    "mass": {"value": 1},
+    "inertia": {k: 1 for k in ("ixx", "ixy", "ixz", "iyy", "iyz", "izz")},
+    "limit": {k: 1 for k in ("lower", "upper", "effort", "velocity")},
+    "dynamics": {"damping": 1, "friction": 1},
+    "safety_controller": {k: 1 for k in ("soft_lower_limit", "soft_upper_limit",
+                                         "k_position", "k_velocity")},
+    "mimic": {"multiplier": 1, "offset": 1},
+    "box": {"size": 3},
+    "cylinder": {"radius": 1, "length": 1},
+    "sphere": {"radius": 1},
+    "mesh": {"scale": 3},
+    "color": {"rgba": 4},
+}
+# A C++ double as urdfdom reads it (istringstream): no inf/nan, no hex, no underscores.
+_DECIMAL = re.compile(r"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?")
+
+
+def _check_numbers(root: ET.Element, where: str) -> None:
+    """Refuse a numeric attribute of a link, joint or material that urdfdom cannot read
+    (:data:`_NUMBERS`): the error names the element and the attribute and gives the value
+    to write (numbers separated by spaces, as URDF wants; a comma is the usual slip)."""
+    for kind in ("link", "joint", "material"):
+        for owner in root.findall(kind):
+            for el in owner.iter():
+                for attr, count in _NUMBERS.get(el.tag, {}).items():
+                    value = el.get(attr)
+                    if value is None:
+                        continue
+                    tokens = value.split()
+                    if len(tokens) == count and all(_DECIMAL.fullmatch(t) for t in tokens):
+                        continue
+                    what = "a number" if count == 1 else f"{count} numbers separated by spaces"
+                    fixed = value.replace(",", " ").split()
+                    hint = (f"; write {attr}=\"{' '.join(fixed)}\"" if len(fixed) == count
+                            and all(_DECIMAL.fullmatch(t) for t in fixed) else "")
+                    raise RobotError(f"{where}: {kind} '{owner.get('name', '?')}' has "
+                                     f"<{el.tag} {attr}=\"{value}\">, which is not {what}"
+                                     f"{hint}")
 
 
 _MOVABLE = ("revolute", "continuous", "prismatic")
@@ -399,6 +463,32 @@ def _lock_joints(root: ET.Element, where: str, pattern: str | None,
     return locked
 
 
+@contextlib.contextmanager
+def native_stderr(out: list[str]):
+    """Collect what C++ code (urdfdom, inside Pinocchio) writes to the process's stderr
+    while the block runs, into ``out`` (one string), instead of the terminal: Python's
+    ``sys.stderr`` never sees it, so it can only be caught at file descriptor 2."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    try:
+        with tempfile.TemporaryFile() as tmp:
+            os.dup2(tmp.fileno(), 2)
+            try:
+                yield out
+            finally:
+                os.dup2(saved, 2)
+                tmp.seek(0)
+                out.append(tmp.read().decode(errors="replace"))
+    finally:
+        os.close(saved)
+
+
+def _urdfdom_error(text: str) -> str | None:
+    """The first "Error: ..." message urdfdom printed, without its source-line trailer."""
+    m = re.search(r"Error:\s*(.+)", text)
+    return m.group(1).strip() if m else None
+
+
 def load_urdf_text(
     text: str,
     where: str,
@@ -426,14 +516,23 @@ def load_urdf_text(
     if root.tag != "robot":
         raise RobotError(f"URDF file '{where}' has root element <{root.tag}>, expected <robot>")
     _check_structure(root, f"URDF '{where}'")
+    _check_numbers(root, f"URDF '{where}'")
     locked = _lock_joints(root, where, lock, dict(lock_values or {}), chain)
     if locked:
         text = ET.tostring(root, encoding="unicode")
+    printed: list[str] = []
     try:
-        model = pin.buildModelFromXML(text)
+        with native_stderr(printed):
+            model = pin.buildModelFromXML(text)
     except Exception as exc:  # Pinocchio raises plain RuntimeError/ValueError
-        msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise RobotError(f"Pinocchio cannot build a model from '{where}': {msg}") from None
+        # urdfdom's own message names the element ("Joint [j1] is of type REVOLUTE but it
+        # does not specify limits"); Pinocchio's says only that the model is not valid.
+        msg = _urdfdom_error("".join(printed)) or (
+            str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__)
+        raise RobotError(f"Pinocchio cannot build a model from '{where}': {msg}; fix the "
+                         "URDF there") from None
+    if "".join(printed).strip():
+        sys.stderr.write("".join(printed))  # warnings of a model that loads: as before
     for j in range(1, model.njoints):
         if model.joints[j].nv != 1:
             raise RobotError(f"URDF '{where}': joint '{model.names[j]}' has "
