@@ -216,6 +216,51 @@ def stiffen_gains(K: NDArray, lam: float, G: NDArray, floor: float = STIFFNESS_F
     return K
 
 
+def soften_for_step(K: NDArray, hold: NDArray, M_inv: NDArray, record_period: float
+                    ) -> tuple[NDArray, float, float]:
+    """The largest candidate step (:func:`step_candidates`) and the gains softened for it:
+    ``(soft, h, rate)`` with ``soft = max(soften_gains(K, M_inv, target), hold)`` and
+    ``h * feedback_rate(soft) <= RK4_DESIGN_MARGIN``.
+
+    Args:
+        K: (n,) designed gains [N m s/rad] before softening.
+        hold: (n,) the least gains that hold the arm up; softening never goes below them.
+        M_inv: (T, n, n) inverse mass matrices at the poses the arm will visit.
+        record_period: The step divides it [s].
+
+    Returns:
+        The gains, the step [s] and their fastest feedback rate [1/s]. If even the smallest
+        step misses the margin, that step and the gains softened for it.
+    """
+    # Soften for the step that will be used, not for MAX_DT: where the step must shrink
+    # anyway (the hold gains alone are too fast for 1 ms), a smaller step resolves a stiffer
+    # arm, and the wrists keep the K that bounds their droop by DROOP rather than
+    # HOLD_DROOP (iCub's 10-joint chain: wrist K at their hold values for 1 ms, but the step
+    # was 0.1 ms regardless; held that softly, the wrists' errors burst whenever the
+    # network's estimate lagged). Arms that run at MAX_DT are designed as before.
+    # At a step h the target rate starts at margin / h; where raising the softened joints
+    # back to their hold gains overshoots it, the others are softened further (down to the
+    # 1 ms target at most), so no step is given up that softening for 1 ms would keep.
+    lowest = RK4_DESIGN_MARGIN / MAX_DT
+    for h in step_candidates(record_period) or [MIN_DT]:
+        target = RK4_DESIGN_MARGIN / h
+        first = None
+        while True:
+            soft = np.maximum(soften_gains(K, M_inv, target), hold)
+            rate = feedback_rate(soft, M_inv)
+            first = first or (soft, rate)
+            if h * rate <= RK4_DESIGN_MARGIN:
+                return soft, h, rate
+            if target <= lowest:
+                break
+            target = max(0.8 * target, lowest)
+    # Even the smallest step misses the margin (the hold gains alone are that fast): keep
+    # the gains softened for that step, since softening further would not reach the margin
+    # but would loosen the wrists (iCub's chain: 1.66 of the margin either way).
+    soft, rate = first
+    return soft, h, rate
+
+
 def orbit_torques(robot: Robot, q: NDArray, dq: NDArray, ddq: NDArray) -> NDArray:
     """RNEA torques (T, n) of the nominal arm along the reference samples."""
     model = robot.model
@@ -256,18 +301,7 @@ def design_feedback(robots: list[Robot], orbit: tuple[NDArray, NDArray, NDArray]
     floor = 1e-6 * inertial  # a joint that needs no torque on the orbit
     K = stiffen_gains(np.maximum(inertial, tau / (lam * DROOP)), lam, G)
     hold = stiffen_gains(np.maximum(tau / (lam * HOLD_DROOP), floor), lam, G)
-    # Soften for the step that will be used, not for MAX_DT: where the step must shrink
-    # anyway (the hold gains alone are too fast for 1 ms), a smaller step resolves a stiffer
-    # arm, and the wrists keep the K that bounds their droop by DROOP rather than
-    # HOLD_DROOP (iCub's 10-joint chain: wrist K at their hold values for 1 ms, but the step
-    # was 0.1 ms regardless; held that softly, the wrists' errors burst whenever the
-    # network's estimate lagged). Arms that run at MAX_DT are designed as before.
-    for h in step_candidates(record_period) or [MIN_DT]:
-        soft = np.maximum(soften_gains(K, M_inv, RK4_DESIGN_MARGIN / h), hold)
-        rate = feedback_rate(soft, M_inv)
-        if h * rate <= RK4_DESIGN_MARGIN:
-            break
-    return soft, h, rate
+    return soften_for_step(K, hold, M_inv, record_period)
 
 
 def design_adaptation(K: NDArray, mean_feature_norm2: float) -> tuple[NDArray, NDArray]:
@@ -342,6 +376,7 @@ __all__ = [
     "mass_matrices",
     "mean_feature_norm2",
     "orbit_poses",
+    "soften_for_step",
     "soften_gains",
     "step_candidates",
     "stiffen_gains",

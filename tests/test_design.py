@@ -82,6 +82,42 @@ def test_designed_gains_follow_the_rules(name):
     assert scn.config["estimator"]["initial"] == "own_position"
 
 
+def _softened_for_1ms(K, hold, M_inv, record_period):
+    """The rule before the step-aware softening: soften for 1 ms, raise to the hold gains,
+    then take the largest candidate step within the margin (or the smallest)."""
+    soft = np.maximum(design.soften_gains(K, M_inv, design.RK4_DESIGN_MARGIN / design.MAX_DT),
+                      hold)
+    rate = design.feedback_rate(soft, M_inv)
+    steps = design.step_candidates(record_period)
+    return soft, next((h for h in steps if h * rate <= design.RK4_DESIGN_MARGIN), steps[-1])
+
+
+def test_softening_for_the_step_never_gives_up_a_step_or_stiffness():
+    """Random coupled arms (60 draws: 3 joints, inertias over three decades, hold gains
+    5-50 % of K): the step-aware rule takes a step at least as large as softening for 1 ms
+    did, and at the same step gains at least as stiff; within the margin unless it is the
+    smallest step."""
+    rng = np.random.default_rng(7)
+    shrunk = stiffer = 0
+    for _ in range(60):
+        L = rng.normal(size=(4, 3, 3)) * np.logspace(-3, 0, 3)[None, :, None]
+        M = L @ np.swapaxes(L, 1, 2) + 1e-4 * np.eye(3)
+        M_inv = np.linalg.inv(M)
+        K = 50.0 * np.diagonal(M, axis1=1, axis2=2).mean(axis=0) * rng.uniform(1, 30, 3)
+        hold = K * rng.uniform(0.05, 0.5, 3)
+        soft, h, rate = design.soften_for_step(K, hold, M_inv, 0.01)
+        old, h_old = _softened_for_1ms(K, hold, M_inv, 0.01)
+        assert h >= h_old
+        assert np.all(hold <= soft * (1 + 1e-12)) and np.all(soft <= K * (1 + 1e-12))
+        assert rate == pytest.approx(design.feedback_rate(soft, M_inv))
+        assert h * rate <= design.RK4_DESIGN_MARGIN or h == design.step_candidates(0.01)[-1]
+        if h == h_old:
+            assert np.all(soft >= old * (1 - 1e-12))
+        shrunk += h < design.MAX_DT
+        stiffer += bool(np.any(soft > 1.2 * old))
+    assert shrunk > 10 and stiffer > 10  # the cases this rule is about occur
+
+
 def test_a_shrunk_step_softens_only_as_far_as_it_needs():
     """Kinova's hold gains are too fast for 1 ms, so its step shrinks; the joints are then
     softened for that step, not for 1 ms: the fastest mode (CRBA of the nominal arm) uses at
