@@ -113,11 +113,14 @@ PENDULUM = """<robot name="p"><link name="base"/>
     (PENDULUM.replace('<limit lower="-2" upper="2" effort="10" velocity="10"/>', ""),
      "joint 'j' is revolute but has no <limit>"),
     (PENDULUM.replace(' effort="10"', ""), "a <limit> without effort"),
+    # Pinocchio would load these with the link's mass or inertia zeroed, without a word.
+    (PENDULUM.replace('<mass value="1"/>', '<mass value="1,"/>'), "<mass value="),
 ])
 def test_a_urdf_slip_is_named_with_a_fix_that_loads(broken, phrase):
-    """A vector written with commas, or a revolute joint without the limits URDF requires
-    (which urdfdom refuses with a message Pinocchio drops): the error names the element,
-    and the XML it says to write, pasted in place of the element, loads."""
+    """A number list written with commas (in a joint, or in an inertial, which Pinocchio
+    would load zeroed), or a revolute joint without the limits URDF requires (urdfdom
+    refuses it with a message Pinocchio drops): the error names the element, and the XML it
+    says to write, pasted in its place, loads."""
     with pytest.raises(RobotError, match=re.escape(phrase)) as err:
         load_urdf_text(broken, "p.urdf")
     message = str(err.value)
@@ -131,6 +134,27 @@ def test_a_urdf_slip_is_named_with_a_fix_that_loads(broken, phrase):
         fixed = re.sub(rf'{attr}="[^"]*,[^"]*"', f'{attr}="{value}"', broken)
     robot = load_urdf_text(fixed, "p.urdf")
     assert robot.dof == 1
+
+
+def test_a_slip_in_a_visual_does_not_refuse_the_arm():
+    """Pinocchio builds the model whatever a visual says (pybullet's racecar has a mesh
+    scale of four numbers): the arm loads, with the same dynamics."""
+    visual = ('<visual><geometry><mesh filename="rod.stl" scale="1 1 1 1"/></geometry>'
+              '</visual></link>')
+    robot = load_urdf_text(PENDULUM.replace("</inertial></link>", "</inertial>" + visual),
+                           "p.urdf")
+    assert robot.dof == 1 and robot.model.inertias[1].mass == 1.0
+
+
+def test_a_locked_joint_needs_no_limit():
+    """A finger joint without <limit>, locked by the hand pattern, is fixed before Pinocchio
+    reads the file: the arm loads, with the finger locked."""
+    finger = """<link name="tip"><inertial><mass value="0.1"/>
+      <inertia ixx="1e-5" ixy="0" ixz="0" iyy="1e-5" iyz="0" izz="1e-5"/></inertial></link>
+      <joint name="finger_joint" type="revolute"><parent link="rod"/><child link="tip"/>
+      <origin xyz="0.5 0 0"/><axis xyz="0 0 1"/></joint></robot>"""
+    robot = load_urdf_text(PENDULUM.replace("</robot>", finger), "p.urdf")
+    assert robot.dof == 1 and "finger_joint" in robot.locked
 
 
 def test_unknown_robot_and_unknown_locked_joint():

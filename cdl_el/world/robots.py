@@ -22,6 +22,7 @@ import shlex
 import sys
 import tempfile
 import xml.etree.ElementTree as ET
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
@@ -214,8 +215,7 @@ class Robot:
 
 
 def _check_structure(root: ET.Element, where: str) -> None:
-    """Refuse floating bases, closed chains and joints without the limits URDF requires,
-    before Pinocchio sees the file."""
+    """Refuse floating bases and closed chains before Pinocchio sees the file."""
     children: dict[str, str] = {}
     parent_of: dict[str, str] = {}  # child link -> parent link
     for joint in root.findall("joint"):
@@ -224,20 +224,6 @@ def _check_structure(root: ET.Element, where: str) -> None:
         if jtype in ("floating", "planar"):
             raise RobotError(f"{where}: joint '{jname}' is {jtype}; only fixed-base arms are "
                              "supported (remove the floating joint or fix the base)")
-        limit = joint.find("limit")
-        if jtype in ("revolute", "prismatic") and (
-                limit is None or limit.get("effort") is None or limit.get("velocity") is None):
-            # urdfdom refuses these with a message Pinocchio does not pass on.
-            unit = "rad" if jtype == "revolute" else "m"
-            got = "no <limit>" if limit is None else "a <limit> without " + " and ".join(
-                a for a in ("effort", "velocity") if limit.get(a) is None)
-            lo, hi = ((limit.get("lower", "-3.14"), limit.get("upper", "3.14"))
-                      if limit is not None else ("-3.14", "3.14"))
-            raise RobotError(
-                f"{where}: joint '{jname}' is {jtype} but has {got}, which URDF requires; "
-                f"write <limit lower=\"{lo}\" upper=\"{hi}\" effort=\"0\" velocity=\"0\"/> "
-                f"in it (its range in {unit}; 0: no effort or speed limit)"
-                + (", or make it type=\"continuous\"" if jtype == "revolute" else ""))
         child = joint.find("child")
         if child is not None:
             link = child.get("link", "")
@@ -261,9 +247,34 @@ def _check_structure(root: ET.Element, where: str) -> None:
             link = parent_of[link]
 
 
-#: The numeric attributes urdfdom parses (tag -> attribute -> how many numbers): a value
-#: it cannot read makes it print "Error: ..." on the C++ stderr and Pinocchio raise a bare
-#: "not a valid URDF model", naming neither the element nor the fix.
+def _check_limits(root: ET.Element, where: str) -> None:
+    """Refuse a revolute or prismatic joint without the <limit effort velocity> URDF
+    requires (urdfdom refuses it with a message Pinocchio does not pass on); run after
+    locking, which turns the joints it locks into fixed ones that need none."""
+    for joint in root.findall("joint"):
+        jtype, jname = joint.get("type", ""), joint.get("name", "?")
+        limit = joint.find("limit")
+        if jtype not in ("revolute", "prismatic") or (
+                limit is not None and limit.get("effort") is not None
+                and limit.get("velocity") is not None):
+            continue
+        unit = "rad" if jtype == "revolute" else "m"
+        got = "no <limit>" if limit is None else "a <limit> without " + " and ".join(
+            a for a in ("effort", "velocity") if limit.get(a) is None)
+        lo, hi = ((limit.get("lower", "-3.14"), limit.get("upper", "3.14"))
+                  if limit is not None else ("-3.14", "3.14"))
+        raise RobotError(
+            f"{where}: joint '{jname}' is {jtype} but has {got}, which URDF requires; "
+            f"write <limit lower=\"{lo}\" upper=\"{hi}\" effort=\"0\" velocity=\"0\"/> in "
+            f"it (its range in {unit}; 0: no effort or speed limit)"
+            + (", or make it type=\"continuous\"" if jtype == "revolute" else ""))
+
+
+#: The numeric attributes of joints and inertials (tag -> attribute -> how many numbers).
+#: urdfdom cannot read a slip there (a comma between the numbers, a fourth number), and
+#: Pinocchio then refuses the joint with a bare "not a valid URDF model" or, worse, loads
+#: the link with a zero mass or inertia without a word. Visuals are not checked: a slip
+#: there changes what playback draws, not the dynamics.
 _NUMBERS = {
     "origin": {"xyz": 3, "rpy": 3},
     "axis": {"xyz": 3},
@@ -274,37 +285,38 @@ _NUMBERS = {
     "safety_controller": {k: 1 for k in ("soft_lower_limit", "soft_upper_limit",
                                          "k_position", "k_velocity")},
     "mimic": {"multiplier": 1, "offset": 1},
-    "box": {"size": 3},
-    "cylinder": {"radius": 1, "length": 1},
-    "sphere": {"radius": 1},
-    "mesh": {"scale": 3},
-    "color": {"rgba": 4},
+    "calibration": {"rising": 1, "falling": 1},
 }
 # A C++ double as urdfdom reads it (istringstream): no inf/nan, no hex, no underscores.
 _DECIMAL = re.compile(r"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?")
 
 
 def _check_numbers(root: ET.Element, where: str) -> None:
-    """Refuse a numeric attribute of a link, joint or material that urdfdom cannot read
-    (:data:`_NUMBERS`): the error names the element and the attribute and gives the value
-    to write (numbers separated by spaces, as URDF wants; a comma is the usual slip)."""
-    for kind in ("link", "joint", "material"):
-        for owner in root.findall(kind):
-            for el in owner.iter():
-                for attr, count in _NUMBERS.get(el.tag, {}).items():
-                    value = el.get(attr)
-                    if value is None:
-                        continue
-                    tokens = value.split()
-                    if len(tokens) == count and all(_DECIMAL.fullmatch(t) for t in tokens):
-                        continue
-                    what = "a number" if count == 1 else f"{count} numbers separated by spaces"
-                    fixed = value.replace(",", " ").split()
-                    hint = (f"; write {attr}=\"{' '.join(fixed)}\"" if len(fixed) == count
-                            and all(_DECIMAL.fullmatch(t) for t in fixed) else "")
-                    raise RobotError(f"{where}: {kind} '{owner.get('name', '?')}' has "
-                                     f"<{el.tag} {attr}=\"{value}\">, which is not {what}"
-                                     f"{hint}")
+    """Refuse a numeric attribute of a joint or of a link's <inertial> that urdfdom cannot
+    read (:data:`_NUMBERS`): the error names the element and the attribute and gives the
+    value to write (numbers separated by spaces, as URDF wants; a comma is the usual
+    slip)."""
+    owners = [("joint", j, j) for j in root.findall("joint")] + [
+        ("link", link, inertial) for link in root.findall("link")
+        for inertial in link.findall("inertial")]
+    for kind, owner, top in owners:
+        for el in top.iter():
+            for attr, count in _NUMBERS.get(el.tag, {}).items():
+                value = el.get(attr)
+                if value is None:
+                    continue
+                tokens = value.split()
+                if len(tokens) == count and all(_DECIMAL.fullmatch(t) for t in tokens):
+                    continue
+                what = "a number" if count == 1 else f"{count} numbers separated by spaces"
+                fixed = value.replace(",", " ").split()
+                hint = (f"; write {attr}=\"{' '.join(fixed)}\"" if len(fixed) == count
+                        and all(_DECIMAL.fullmatch(t) for t in fixed) else "")
+                if "$(" in value or "${" in value:
+                    hint = ("; it is a xacro expression: expand the file first (pip install "
+                            "xacro; xacro robot.urdf.xacro > robot.urdf)")
+                raise RobotError(f"{where}: {kind} '{owner.get('name', '?')}' has "
+                                 f"<{el.tag} {attr}=\"{value}\">, which is not {what}{hint}")
 
 
 _MOVABLE = ("revolute", "continuous", "prismatic")
@@ -464,7 +476,7 @@ def _lock_joints(root: ET.Element, where: str, pattern: str | None,
 
 
 @contextlib.contextmanager
-def native_stderr(out: list[str]):
+def _native_stderr(out: list[str]) -> Iterator[list[str]]:
     """Collect what C++ code (urdfdom, inside Pinocchio) writes to the process's stderr
     while the block runs, into ``out`` (one string), instead of the terminal: Python's
     ``sys.stderr`` never sees it, so it can only be caught at file descriptor 2."""
@@ -516,13 +528,15 @@ def load_urdf_text(
     if root.tag != "robot":
         raise RobotError(f"URDF file '{where}' has root element <{root.tag}>, expected <robot>")
     _check_structure(root, f"URDF '{where}'")
-    _check_numbers(root, f"URDF '{where}'")
+    _check_numbers(root, f"URDF '{where}'")  # before locking, which reads the joints' numbers
     locked = _lock_joints(root, where, lock, dict(lock_values or {}), chain)
+    # As Pinocchio will read it: a joint locked is fixed, and needs no limits.
+    _check_limits(root, f"URDF '{where}'")
     if locked:
         text = ET.tostring(root, encoding="unicode")
     printed: list[str] = []
     try:
-        with native_stderr(printed):
+        with _native_stderr(printed):
             model = pin.buildModelFromXML(text)
     except Exception as exc:  # Pinocchio raises plain RuntimeError/ValueError
         # urdfdom's own message names the element ("Joint [j1] is of type REVOLUTE but it
