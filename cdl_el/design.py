@@ -75,6 +75,9 @@ MIN_DT = 1e-4
 RK4_REAL_AXIS_LIMIT = 2.785
 #: The design keeps h * (fastest feedback rate over the orbit) below this.
 RK4_DESIGN_MARGIN = 1.0
+#: Where no step is within the margin, the chosen gains' rate is at most this factor above
+#: the slowest of the softenings tried at the smallest step.
+FALLBACK_RATE_SLACK = 1.1
 #: Leader joint speeds at most this fraction of the URDF's velocity limit.
 VELOCITY_FRACTION = 0.5
 #: Trajectory network: Gaussian width and allocation distance, in units of the orbit's
@@ -230,7 +233,8 @@ def soften_for_step(K: NDArray, hold: NDArray, M_inv: NDArray, record_period: fl
 
     Returns:
         The gains, the step [s] and their fastest feedback rate [1/s]. If even the smallest
-        step misses the margin, that step and the gains softened for it.
+        step misses the margin, that step and the stiffest gains tried whose rate is within
+        :data:`FALLBACK_RATE_SLACK` of the slowest tried.
     """
     # Soften for the step that will be used, not for MAX_DT: where the step must shrink
     # anyway (the hold gains alone are too fast for 1 ms), a smaller step resolves a stiffer
@@ -244,20 +248,22 @@ def soften_for_step(K: NDArray, hold: NDArray, M_inv: NDArray, record_period: fl
     lowest = RK4_DESIGN_MARGIN / MAX_DT
     for h in step_candidates(record_period) or [MIN_DT]:
         target = RK4_DESIGN_MARGIN / h
-        first = None
+        tried = []  # stiffest first
         while True:
             soft = np.maximum(soften_gains(K, M_inv, target), hold)
             rate = feedback_rate(soft, M_inv)
-            first = first or (soft, rate)
             if h * rate <= RK4_DESIGN_MARGIN:
                 return soft, h, rate
+            tried.append((soft, rate))
             if target <= lowest:
                 break
             target = max(0.8 * target, lowest)
-    # Even the smallest step misses the margin (the hold gains alone are that fast): keep
-    # the gains softened for that step, since softening further would not reach the margin
-    # but would loosen the wrists (iCub's chain: 1.66 of the margin either way).
-    soft, rate = first
+    # Even the smallest step misses the margin (the hold gains alone are that fast). Where
+    # softening further barely lowers the rate (iCub's chain: 1.66 of the margin either
+    # way), it would only loosen the wrists: keep the stiffest gains within
+    # :data:`FALLBACK_RATE_SLACK` of the slowest rate tried.
+    slowest = min(rate for _, rate in tried)
+    soft, rate = next(t for t in tried if t[1] <= FALLBACK_RATE_SLACK * slowest)
     return soft, h, rate
 
 

@@ -93,29 +93,33 @@ def _softened_for_1ms(K, hold, M_inv, record_period):
 
 
 def test_softening_for_the_step_never_gives_up_a_step_or_stiffness():
-    """Random coupled arms (60 draws: 3 joints, inertias over three decades, hold gains
-    5-50 % of K): the step-aware rule takes a step at least as large as softening for 1 ms
-    did, and at the same step gains at least as stiff; within the margin unless it is the
-    smallest step."""
-    rng = np.random.default_rng(7)
-    shrunk = stiffer = 0
+    """Random coupled arms (60 draws: 3 joints, inertias over four decades, hold gains
+    5-90 % of K): the step-aware rule takes a step at least as large as softening for 1 ms
+    did, and at the same step gains at least as stiff; within the margin, or else at the
+    smallest step with a rate at most FALLBACK_RATE_SLACK above the 1 ms rule's."""
+    rng = np.random.default_rng(11)  # 3 draws where the stiffest softening is > 10 % faster
+    shrunk = stiffer = missed = 0
     for _ in range(60):
-        L = rng.normal(size=(4, 3, 3)) * np.logspace(-3, 0, 3)[None, :, None]
-        M = L @ np.swapaxes(L, 1, 2) + 1e-4 * np.eye(3)
+        L = rng.normal(size=(4, 3, 3)) * np.logspace(-4, 0, 3)[None, :, None]
+        M = L @ np.swapaxes(L, 1, 2) + 1e-5 * np.eye(3)
         M_inv = np.linalg.inv(M)
         K = 50.0 * np.diagonal(M, axis1=1, axis2=2).mean(axis=0) * rng.uniform(1, 30, 3)
-        hold = K * rng.uniform(0.05, 0.5, 3)
+        hold = K * rng.uniform(0.05, 0.9, 3)
         soft, h, rate = design.soften_for_step(K, hold, M_inv, 0.01)
         old, h_old = _softened_for_1ms(K, hold, M_inv, 0.01)
         assert h >= h_old
         assert np.all(hold <= soft * (1 + 1e-12)) and np.all(soft <= K * (1 + 1e-12))
         assert rate == pytest.approx(design.feedback_rate(soft, M_inv))
-        assert h * rate <= design.RK4_DESIGN_MARGIN or h == design.step_candidates(0.01)[-1]
+        if h * rate > design.RK4_DESIGN_MARGIN:  # no step fits: the smallest, and no faster
+            assert h == design.step_candidates(0.01)[-1]  # than the 1 ms rule, but for slack
+            rate_old = design.feedback_rate(old, M_inv)
+            assert rate <= design.FALLBACK_RATE_SLACK * rate_old * (1 + 1e-12)
         if h == h_old:
             assert np.all(soft >= old * (1 - 1e-12))
         shrunk += h < design.MAX_DT
         stiffer += bool(np.any(soft > 1.2 * old))
-    assert shrunk > 10 and stiffer > 10  # the cases this rule is about occur
+        missed += h * rate > design.RK4_DESIGN_MARGIN
+    assert shrunk > 10 and stiffer > 10 and missed > 3  # the cases this is about occur
 
 
 def test_a_shrunk_step_softens_only_as_far_as_it_needs():

@@ -113,8 +113,11 @@ PENDULUM = """<robot name="p"><link name="base"/>
     (PENDULUM.replace('<limit lower="-2" upper="2" effort="10" velocity="10"/>', ""),
      "joint 'j' is revolute but has no <limit>"),
     (PENDULUM.replace(' effort="10"', ""), "a <limit> without effort"),
-    # Pinocchio would load these with the link's mass or inertia zeroed, without a word.
+    # Pinocchio would load these without the link's inertial, raising nothing.
     (PENDULUM.replace('<mass value="1"/>', '<mass value="1,"/>'), "<mass value="),
+    (PENDULUM.replace('<mass value="1"/>', '<mass value="1 "/>'), "<mass value="),
+    # A <limit> given keeps its numbers in the fix (a velocity limit is not dropped).
+    (PENDULUM.replace(' effort="10"', ""), 'velocity="10"/>'),
 ])
 def test_a_urdf_slip_is_named_with_a_fix_that_loads(broken, phrase):
     """A number list written with commas (in a joint, or in an inertial, which Pinocchio
@@ -129,9 +132,10 @@ def test_a_urdf_slip_is_named_with_a_fix_that_loads(broken, phrase):
     if fix.group(1).startswith("<limit"):
         fixed = re.sub(r"<limit[^>]*/>", "", broken).replace(
             '<axis xyz="0 -1 0"/>', '<axis xyz="0 -1 0"/>' + fix.group(1))
-    else:
-        attr, value = fix.group(2), fix.group(3)
-        fixed = re.sub(rf'{attr}="[^"]*,[^"]*"', f'{attr}="{value}"', broken)
+    else:  # the message quotes the element as written: put the value it gives there
+        written = re.search(r'<\w+ (\w+="[^"]*")>', message).group(1)
+        assert written in broken, message
+        fixed = broken.replace(written, fix.group(0).removeprefix("write "))
     robot = load_urdf_text(fixed, "p.urdf")
     assert robot.dof == 1
 
@@ -144,6 +148,34 @@ def test_a_slip_in_a_visual_does_not_refuse_the_arm():
     robot = load_urdf_text(PENDULUM.replace("</inertial></link>", "</inertial>" + visual),
                            "p.urdf")
     assert robot.dof == 1 and robot.model.inertias[1].mass == 1.0
+
+
+def test_what_urdfdom_does_not_read_is_not_refused_and_a_decimal_comma_gets_no_guess():
+    """urdfdom reads no axis of a fixed joint and only the first <origin>: slips there load;
+    "0,5 1" may be a decimal comma, so the error names it without guessing a value."""
+    fixed = """<link name="cap"/><joint name="fix" type="fixed"><parent link="rod"/>
+      <child link="cap"/><axis xyz="1,0,0"/></joint></robot>"""
+    assert load_urdf_text(PENDULUM.replace("</robot>", fixed), "p.urdf").dof == 1
+    second = PENDULUM.replace('<axis xyz="0 -1 0"/>',
+                              '<origin xyz="0 0 0"/><origin xyz="1,2,3"/><axis xyz="0 -1 0"/>')
+    assert load_urdf_text(second, "p.urdf").dof == 1
+    with pytest.raises(RobotError, match=r"which is not 3 numbers separated by spaces$"):
+        load_urdf_text(PENDULUM.replace('<axis xyz="0 -1 0"/>', '<axis xyz="0,5 -1 0"/>'),
+                       "p.urdf")
+
+
+def test_urdfdom_refusal_is_its_own_message_not_a_visual_slip_before_it(capfd):
+    """A file urdfdom refuses for a joint type, with a visual slip before it that
+    Pinocchio would let pass: the one error names the joint type, and nothing reaches the
+    terminal at file-descriptor level."""
+    visual = ('<visual><geometry><mesh filename="rod.stl" scale="1 1 1 1"/></geometry>'
+              '</visual></link>')
+    broken = PENDULUM.replace("</inertial></link>", "</inertial>" + visual).replace(
+        'type="revolute"', 'type="revolving"')
+    capfd.readouterr()
+    with pytest.raises(RobotError, match=re.escape("no known type [revolving]")):
+        load_urdf_text(broken, "p.urdf")
+    assert capfd.readouterr().err == ""
 
 
 def test_a_locked_joint_needs_no_limit():

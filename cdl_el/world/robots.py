@@ -21,6 +21,7 @@ import re
 import shlex
 import sys
 import tempfile
+import threading
 import xml.etree.ElementTree as ET
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -248,38 +249,40 @@ def _check_structure(root: ET.Element, where: str) -> None:
 
 
 def _check_limits(root: ET.Element, where: str) -> None:
-    """Refuse a revolute or prismatic joint without the <limit effort velocity> URDF
-    requires (urdfdom refuses it with a message Pinocchio does not pass on); run after
-    locking, which turns the joints it locks into fixed ones that need none."""
+    """Refuse a movable joint without the <limit effort velocity> URDF requires of a
+    revolute or prismatic joint and of any <limit> given (urdfdom refuses it with a message
+    Pinocchio does not pass on); run after locking, which turns the joints it locks into
+    fixed ones without limits."""
     for joint in root.findall("joint"):
         jtype, jname = joint.get("type", ""), joint.get("name", "?")
         limit = joint.find("limit")
-        if jtype not in ("revolute", "prismatic") or (
-                limit is not None and limit.get("effort") is not None
-                and limit.get("velocity") is not None):
+        needs = jtype in ("revolute", "prismatic") or limit is not None
+        if not needs or (limit is not None and limit.get("effort") is not None
+                         and limit.get("velocity") is not None):
             continue
-        unit = "rad" if jtype == "revolute" else "m"
+        unit, span = ("rad", "3.14") if jtype != "prismatic" else ("m", "1")
         got = "no <limit>" if limit is None else "a <limit> without " + " and ".join(
             a for a in ("effort", "velocity") if limit.get(a) is None)
-        lo, hi = ((limit.get("lower", "-3.14"), limit.get("upper", "3.14"))
-                  if limit is not None else ("-3.14", "3.14"))
+        given = {} if limit is None else limit.attrib
+        fix = (f'<limit lower="{given.get("lower", "-" + span)}" '
+               f'upper="{given.get("upper", span)}" effort="{given.get("effort", "0")}" '
+               f'velocity="{given.get("velocity", "0")}"/>')
         raise RobotError(
             f"{where}: joint '{jname}' is {jtype} but has {got}, which URDF requires; "
-            f"write <limit lower=\"{lo}\" upper=\"{hi}\" effort=\"0\" velocity=\"0\"/> in "
-            f"it (its range in {unit}; 0: no effort or speed limit)"
-            + (", or make it type=\"continuous\"" if jtype == "revolute" else ""))
+            f"write {fix} in it (its range in {unit}; 0: no effort or speed limit)"
+            + (', or make it type="continuous"' if jtype == "revolute" and limit is None
+               else ""))
 
 
-#: The numeric attributes of joints and inertials (tag -> attribute -> how many numbers).
-#: urdfdom cannot read a slip there (a comma between the numbers, a fourth number), and
-#: Pinocchio then refuses the joint with a bare "not a valid URDF model" or, worse, loads
-#: the link with a zero mass or inertia without a word. Visuals are not checked: a slip
-#: there changes what playback draws, not the dynamics.
-_NUMBERS = {
+#: The numeric attributes of joints and inertials that urdfdom reads (tag -> attribute ->
+#: how many numbers). A slip there (a comma between the numbers, a fourth number, a space
+#: around a mass) and urdfdom cannot read it: Pinocchio then refuses a joint with a bare
+#: "not a valid URDF model", and loads a link without its <inertial> (no mass, centre of
+#: mass or inertia) raising nothing. Visuals are not checked: a slip there changes what
+#: playback draws, not the dynamics.
+_JOINT_NUMBERS = {
     "origin": {"xyz": 3, "rpy": 3},
     "axis": {"xyz": 3},
-    "mass": {"value": 1},
-    "inertia": {k: 1 for k in ("ixx", "ixy", "ixz", "iyy", "iyz", "izz")},
     "limit": {k: 1 for k in ("lower", "upper", "effort", "velocity")},
     "dynamics": {"damping": 1, "friction": 1},
     "safety_controller": {k: 1 for k in ("soft_lower_limit", "soft_upper_limit",
@@ -287,36 +290,69 @@ _NUMBERS = {
     "mimic": {"multiplier": 1, "offset": 1},
     "calibration": {"rising": 1, "falling": 1},
 }
+_INERTIAL_NUMBERS = {
+    "origin": {"xyz": 3, "rpy": 3},
+    "mass": {"value": 1},
+    "inertia": {k: 1 for k in ("ixx", "ixy", "ixz", "iyy", "iyz", "izz")},
+}
+#: What locking a joint reads of it (:func:`_lock_joints`); the rest it removes.
+_READ_BY_LOCKING = ("origin", "axis", "limit")
 # A C++ double as urdfdom reads it (istringstream): no inf/nan, no hex, no underscores.
 _DECIMAL = re.compile(r"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?")
 
 
-def _check_numbers(root: ET.Element, where: str) -> None:
+def _number_slip(attr: str, value: str, count: int, strict: bool) -> str | None:
+    """Why ``value`` is not ``count`` numbers as urdfdom reads them (None: it is), with the
+    value to write where that is unambiguous. ``strict``: a single number with spaces
+    around it is a slip too (urdfdom's inertial parser refuses it)."""
+    tokens = [t for t in value.split(" ") if t]
+    if count == 1 and strict and tokens != [value]:
+        tokens = [value]
+    if len(tokens) == count and all(_DECIMAL.fullmatch(t) for t in tokens):
+        return None
+    what = "a number" if count == 1 else f"{count} numbers separated by spaces"
+    if "$(" in value or "${" in value:
+        return (f"which is not {what}; it is a xacro expression: expand the file first (pip "
+                "install xacro; xacro robot.urdf.xacro > robot.urdf)")
+    # Commas as separators ("1.57, 1.31 1.57", "0,-1,0"), never as decimal marks: a comma
+    # between two digits next to a space ("0,5 1") may be either, and gets no hint.
+    fixed = [t for t in re.split(r"[\s,]+", value.strip()) if t]
+    ambiguous = re.search(r"\d,\d", value) is not None and " " in value.strip()
+    if (not ambiguous and len(fixed) == count and all(_DECIMAL.fullmatch(t) for t in fixed)
+            and " ".join(fixed) != value):
+        return f'which is not {what}; write {attr}="{" ".join(fixed)}"'
+    return f"which is not {what}"
+
+
+def _check_numbers(root: ET.Element, where: str, *, locking: bool) -> None:
     """Refuse a numeric attribute of a joint or of a link's <inertial> that urdfdom cannot
-    read (:data:`_NUMBERS`): the error names the element and the attribute and gives the
-    value to write (numbers separated by spaces, as URDF wants; a comma is the usual
-    slip)."""
-    owners = [("joint", j, j) for j in root.findall("joint")] + [
-        ("link", link, inertial) for link in root.findall("link")
-        for inertial in link.findall("inertial")]
-    for kind, owner, top in owners:
-        for el in top.iter():
-            for attr, count in _NUMBERS.get(el.tag, {}).items():
-                value = el.get(attr)
-                if value is None:
-                    continue
-                tokens = value.split()
-                if len(tokens) == count and all(_DECIMAL.fullmatch(t) for t in tokens):
-                    continue
-                what = "a number" if count == 1 else f"{count} numbers separated by spaces"
-                fixed = value.replace(",", " ").split()
-                hint = (f"; write {attr}=\"{' '.join(fixed)}\"" if len(fixed) == count
-                        and all(_DECIMAL.fullmatch(t) for t in fixed) else "")
-                if "$(" in value or "${" in value:
-                    hint = ("; it is a xacro expression: expand the file first (pip install "
-                            "xacro; xacro robot.urdf.xacro > robot.urdf)")
+    read: the error names the element and the attribute and, where it is clear, the value
+    to write. ``locking``: before locking, only what locking reads of every joint; after
+    it, the rest (a locked joint has lost its other elements). urdfdom reads the first
+    element of each kind, and no axis of a fixed joint."""
+    checks = []
+    for joint in root.findall("joint"):
+        for tag, attrs in _JOINT_NUMBERS.items():
+            if (tag in _READ_BY_LOCKING) != locking:
+                continue
+            if tag == "axis" and joint.get("type") in ("fixed", "floating"):
+                continue
+            checks.append(("joint", joint, joint.find(tag), attrs, False))
+    if not locking:
+        for link in root.findall("link"):
+            inertial = link.find("inertial")
+            if inertial is not None:
+                checks.extend(("link", link, inertial.find(tag), attrs, True)
+                              for tag, attrs in _INERTIAL_NUMBERS.items())
+    for kind, owner, el, attrs, strict in checks:
+        if el is None:
+            continue
+        for attr, count in attrs.items():
+            value = el.get(attr)
+            slip = None if value is None else _number_slip(attr, value, count, strict)
+            if slip is not None:
                 raise RobotError(f"{where}: {kind} '{owner.get('name', '?')}' has "
-                                 f"<{el.tag} {attr}=\"{value}\">, which is not {what}{hint}")
+                                 f"<{el.tag} {attr}=\"{value}\">, {slip}")
 
 
 _MOVABLE = ("revolute", "continuous", "prismatic")
@@ -475,30 +511,54 @@ def _lock_joints(root: ET.Element, where: str, pattern: str | None,
     return locked
 
 
+_STDERR_LOCK = threading.Lock()
+
+
 @contextlib.contextmanager
 def _native_stderr(out: list[str]) -> Iterator[list[str]]:
     """Collect what C++ code (urdfdom, inside Pinocchio) writes to the process's stderr
     while the block runs, into ``out`` (one string), instead of the terminal: Python's
-    ``sys.stderr`` never sees it, so it can only be caught at file descriptor 2."""
-    sys.stderr.flush()
-    saved = os.dup(2)
-    try:
-        with tempfile.TemporaryFile() as tmp:
-            os.dup2(tmp.fileno(), 2)
-            try:
-                yield out
-            finally:
-                os.dup2(saved, 2)
-                tmp.seek(0)
-                out.append(tmp.read().decode(errors="replace"))
-    finally:
-        os.close(saved)
+    ``sys.stderr`` never sees it, so it can only be caught at file descriptor 2. Other
+    threads' writes to it in that time are collected too; two captures never overlap. If
+    there is no descriptor 2 to redirect, nothing is collected."""
+    with _STDERR_LOCK:
+        if sys.stderr is not None:
+            sys.stderr.flush()
+        try:
+            saved = os.dup(2)
+        except OSError:
+            yield out
+            return
+        try:
+            with tempfile.TemporaryFile() as tmp:
+                os.dup2(tmp.fileno(), 2)
+                try:
+                    yield out
+                finally:
+                    os.dup2(saved, 2)
+                    tmp.seek(0)
+                    out.append(tmp.read().decode(errors="replace"))
+        finally:
+            os.close(saved)
+
+
+#: urdfdom's summaries of an error it printed just before ("... for Link [x]").
+_URDFDOM_SUMMARIES = re.compile(r"Could not parse (visual|collision|inertial|link) element|"
+                                r"joint xml is not initialized correctly|Failed to build tree")
 
 
 def _urdfdom_error(text: str) -> str | None:
-    """The first "Error: ..." message urdfdom printed, without its source-line trailer."""
-    m = re.search(r"Error:\s*(.+)", text)
-    return m.group(1).strip() if m else None
+    """The message of the error that made urdfdom refuse the file: the first one printed
+    that is neither a summary nor the reason of a visual's or collision's failure (links
+    are read before joints, and Pinocchio builds a model whatever a visual says)."""
+    messages = [m.strip() for m in re.findall(r"Error:\s*(.+)", text)]
+    for k, message in enumerate(messages):
+        after = messages[k + 1] if k + 1 < len(messages) else ""
+        if _URDFDOM_SUMMARIES.search(message) or re.search(
+                r"Could not parse (visual|collision) element", after):
+            continue
+        return message
+    return messages[0] if messages else None
 
 
 def load_urdf_text(
@@ -528,25 +588,30 @@ def load_urdf_text(
     if root.tag != "robot":
         raise RobotError(f"URDF file '{where}' has root element <{root.tag}>, expected <robot>")
     _check_structure(root, f"URDF '{where}'")
-    _check_numbers(root, f"URDF '{where}'")  # before locking, which reads the joints' numbers
+    _check_numbers(root, f"URDF '{where}'", locking=True)  # what locking reads of the joints
     locked = _lock_joints(root, where, lock, dict(lock_values or {}), chain)
-    # As Pinocchio will read it: a joint locked is fixed, and needs no limits.
+    # The rest as Pinocchio will read it: a locked joint is fixed, without limits.
+    _check_numbers(root, f"URDF '{where}'", locking=False)
     _check_limits(root, f"URDF '{where}'")
     if locked:
         text = ET.tostring(root, encoding="unicode")
     printed: list[str] = []
-    try:
-        with _native_stderr(printed):
+    failure: Exception | None = None
+    with _native_stderr(printed):
+        try:
             model = pin.buildModelFromXML(text)
-    except Exception as exc:  # Pinocchio raises plain RuntimeError/ValueError
-        # urdfdom's own message names the element ("Joint [j1] is of type REVOLUTE but it
-        # does not specify limits"); Pinocchio's says only that the model is not valid.
-        msg = _urdfdom_error("".join(printed)) or (
-            str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__)
+        except Exception as exc:  # Pinocchio raises plain RuntimeError/ValueError
+            failure = exc
+    if failure is not None:
+        # urdfdom's own message names the element ("Joint [j1] has no known type
+        # [revolving]"); Pinocchio's says only that the model is not valid.
+        msg = _urdfdom_error("".join(printed)) or (str(failure).strip().splitlines()[0]
+                                                   if str(failure).strip()
+                                                   else type(failure).__name__)
         raise RobotError(f"Pinocchio cannot build a model from '{where}': {msg}; fix the "
                          "URDF there") from None
-    if "".join(printed).strip():
-        sys.stderr.write("".join(printed))  # warnings of a model that loads: as before
+    if "".join(printed).strip() and sys.stderr is not None:
+        sys.stderr.write("".join(printed))  # what urdfdom says of a model that loads
     for j in range(1, model.njoints):
         if model.joints[j].nv != 1:
             raise RobotError(f"URDF '{where}': joint '{model.names[j]}' has "
