@@ -146,16 +146,21 @@ def _environment_warnings(scn: Scenario) -> list[str]:
 
 
 def _robot_warnings(scn: Scenario) -> list[str]:
-    """A URDF whose movable joints branch (a humanoid, two arms, unlocked fingers) is
-    controlled whole, as one arm: said once per arm (URDF and joints), with the ``--chain``
-    that keeps one branch (:meth:`~cdl_el.world.robots.Robot.branch_note`), since one arm
-    is usually what was meant."""
+    """Said once per arm (URDF and joints): what urdfdom reported of a URDF that Pinocchio
+    built a model from anyway; and that a URDF whose movable joints branch (a humanoid, two
+    arms, unlocked fingers) is controlled whole, as one arm, with the ``--chain`` that keeps
+    one branch (:meth:`~cdl_el.world.robots.Robot.branch_note`), since one arm is usually
+    what was meant."""
     out, seen = [], set()
     for robot in scn.robots:
         key = (str(robot.source), tuple(robot.joint_names))
         if key in seen:
             continue
         seen.add(key)
+        if robot.parser_notes:
+            out.append(f"{robot.name} ({robot.source.name}): urdfdom, the URDF parser inside "
+                       f"Pinocchio, reports: {'; '.join(robot.parser_notes)}; the model was "
+                       "built anyway, so check those elements of the URDF")
         note = robot.branch_note()
         if note is not None:
             out.append(f"{robot.name} ({robot.source.name}) was controlled whole, as one "

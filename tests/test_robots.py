@@ -140,14 +140,43 @@ def test_a_urdf_slip_is_named_with_a_fix_that_loads(broken, phrase):
     assert robot.dof == 1
 
 
-def test_a_slip_in_a_visual_does_not_refuse_the_arm():
+def test_a_slip_in_a_visual_does_not_refuse_the_arm(capfd):
     """Pinocchio builds the model whatever a visual says (pybullet's racecar has a mesh
-    scale of four numbers): the arm loads, with the same dynamics."""
+    scale of four numbers): the arm loads, with the same dynamics, and what urdfdom said
+    is kept, with its link, for the run's warnings instead of raw lines on the terminal."""
     visual = ('<visual><geometry><mesh filename="rod.stl" scale="1 1 1 1"/></geometry>'
               '</visual></link>')
+    capfd.readouterr()
     robot = load_urdf_text(PENDULUM.replace("</inertial></link>", "</inertial>" + visual),
                            "p.urdf")
     assert robot.dof == 1 and robot.model.inertias[1].mass == 1.0
+    [note] = robot.parser_notes
+    assert "Mesh scale was specified, but could not be parsed" in note
+    assert note.endswith("(link 'rod', its visual)")
+    assert capfd.readouterr().err == ""
+    assert load_urdf_text(PENDULUM, "p.urdf").parser_notes == ()
+
+
+def test_what_urdfdom_reports_of_an_arm_it_loads_is_one_warning_of_the_run(tmp_path, capfd):
+    """An inertial without <inertia> (airo-models' Schunk gripper has one): the run completes
+    and warns once, before it starts and in metrics.json, naming the link."""
+    from cdl_el.app.cli import main
+
+    point_mass = ('<link name="tip"><inertial><origin xyz="0.1 0 0"/><mass value="0.5"/>'
+                  '</inertial></link><joint name="j2" type="continuous"><parent link="rod"/>'
+                  '<child link="tip"/><origin xyz="0.5 0 0"/><axis xyz="0 -1 0"/></joint>'
+                  '</robot>')
+    urdf = tmp_path / "p.urdf"
+    urdf.write_text(PENDULUM.replace("</robot>", point_mass))
+    out = tmp_path / "run"
+    capfd.readouterr()
+    assert main(["--urdf", str(urdf), "--agents", "2", "--duration", "0.5", "--out",
+                 str(out), "--quiet", "--no-figures"]) == 0
+    err = capfd.readouterr().err
+    said = "Inertial element must have inertia element (link 'tip', its inertial)"
+    assert err.count(said) == 1 and "Error:" not in err, err
+    [warning] = json.loads((out / "metrics.json").read_text())["warnings"]
+    assert said in warning and "(p.urdf): urdfdom" in warning
 
 
 def test_what_urdfdom_does_not_read_is_not_refused_and_a_decimal_comma_gets_no_guess():

@@ -136,6 +136,10 @@ class Robot:
         locked: Names and values of the joints locked out of the arm.
         urdf_text: The URDF the model was built from (after any per-agent scaling).
         parameters: Per-link masses [kg] and scale factors actually used.
+        package_dirs: Folders that ``package://`` mesh paths resolve against.
+        parser_notes: What urdfdom, the parser inside Pinocchio, reported of a file it
+            built a model from anyway (e.g. "Inertial element must have inertia element
+            (link 'tip', its inertial)"), for the run's warnings.
     """
 
     name: str
@@ -145,6 +149,7 @@ class Robot:
     urdf_text: str = ""
     parameters: dict = field(default_factory=dict)
     package_dirs: list[str] = field(default_factory=list)
+    parser_notes: tuple[str, ...] = ()
 
     @property
     def dof(self) -> int:
@@ -561,6 +566,22 @@ def _urdfdom_error(text: str) -> str | None:
     return messages[0] if messages else None
 
 
+def _urdfdom_notes(text: str) -> tuple[str, ...]:
+    """urdfdom's messages, each once, with the link of the summary that follows a reason
+    ("Could not parse inertial element for Link [x]") folded into the reason."""
+    notes: list[str] = []
+    folded = False
+    for message in (m.strip() for m in re.findall(r"Error:\s*(.+)", text)):
+        summary = re.match(r"Could not parse (\w+) element for Link \[([^\]]*)\]", message)
+        if summary and notes and not folded:
+            notes[-1] += f" (link '{summary.group(2)}', its {summary.group(1)})"
+            folded = True
+            continue
+        folded = bool(summary)
+        notes.append(message)
+    return tuple(dict.fromkeys(notes))
+
+
 def load_urdf_text(
     text: str,
     where: str,
@@ -610,8 +631,7 @@ def load_urdf_text(
                                                    else type(failure).__name__)
         raise RobotError(f"Pinocchio cannot build a model from '{where}': {msg}; fix the "
                          "URDF there") from None
-    if "".join(printed).strip() and sys.stderr is not None:
-        sys.stderr.write("".join(printed))  # what urdfdom says of a model that loads
+    notes = _urdfdom_notes("".join(printed))  # of a model that loads: the run warns
     for j in range(1, model.njoints):
         if model.joints[j].nv != 1:
             raise RobotError(f"URDF '{where}': joint '{model.names[j]}' has "
@@ -623,7 +643,7 @@ def load_urdf_text(
     return Robot(name=str(root.get("name", Path(where).stem)), source=source or Path(where),
                  model=model, locked=locked, urdf_text=text,
                  parameters={"joint_body_masses": masses},
-                 package_dirs=list(package_dirs or []))
+                 package_dirs=list(package_dirs or []), parser_notes=notes)
 
 
 def _declare_prefixes(text: str) -> str | None:
