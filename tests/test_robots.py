@@ -159,7 +159,8 @@ def test_a_slip_in_a_visual_does_not_refuse_the_arm(capfd):
 
 def test_what_urdfdom_reports_of_an_arm_it_loads_is_one_warning_of_the_run(tmp_path, capfd):
     """An inertial without <inertia> (airo-models' Schunk gripper has one): the run completes
-    and warns once, before it starts and in metrics.json, naming the link."""
+    and warns once, before it starts and in metrics.json, naming the link; its playback
+    prints none of urdfdom's lines."""
     from cdl_el.app.cli import main
 
     point_mass = ('<link name="tip"><inertial><origin xyz="0.1 0 0"/><mass value="0.5"/>'
@@ -177,6 +178,9 @@ def test_what_urdfdom_reports_of_an_arm_it_loads_is_one_warning_of_the_run(tmp_p
     assert err.count(said) == 1 and "Error:" not in err, err
     [warning] = json.loads((out / "metrics.json").read_text())["warnings"]
     assert said in warning and "(p.urdf): urdfdom" in warning
+    # Playing the run back rebuilds the arm from its saved URDF, quietly: it was said.
+    assert main(["play", str(out), "--html", str(tmp_path / "p.html")]) == 0
+    assert "Error:" not in capfd.readouterr().err
 
 
 def test_what_urdfdom_does_not_read_is_not_refused_and_a_decimal_comma_gets_no_guess():

@@ -51,7 +51,7 @@ import pinocchio as pin
 
 from cdl_el.app.meshcat_server import GHOST_OPACITY, GHOST_RGB, page_parts
 from cdl_el.errors import CdlError, RunDirectoryError
-from cdl_el.world.robots import example_robot_data_share
+from cdl_el.world.robots import example_robot_data_share, native_stderr
 
 #: Spacing of the agents' bases along x [m] when nothing was recorded (``run --view``).
 BASE_SPACING = 1.2
@@ -144,8 +144,10 @@ def _visual_geometry(agent: int, model: pin.Model, urdf_text: str,
                      package_dirs: list[str]) -> pin.GeometryModel:
     """The arm's visual geometry; missing meshes warn and leave the arm without visuals."""
     try:
-        return pin.buildGeomFromUrdfString(model, urdf_text, pin.GeometryType.VISUAL,
-                                           package_dirs=package_dirs)
+        # What urdfdom prints of the file at fd 2 was a warning of the run already.
+        with native_stderr([]):
+            return pin.buildGeomFromUrdfString(model, urdf_text, pin.GeometryType.VISUAL,
+                                               package_dirs=package_dirs)
     except Exception as exc:
         warnings.warn(f"agent {agent}: meshes unavailable ({str(exc).splitlines()[0]}); "
                       "drawing it without visuals", stacklevel=2)
@@ -261,7 +263,8 @@ def load_recording(run_dir: str | Path, agents: list[int] | None = None) -> Reco
             raise RunDirectoryError(f"'{run_dir}' lacks robots/agent_{i}.urdf")
         text = urdf.read_text()
         try:
-            model = pin.buildModelFromXML(text)
+            with native_stderr([]):  # urdfdom's notes of the file were the run's warnings
+                model = pin.buildModelFromXML(text)
         except Exception as exc:
             raise RunDirectoryError(f"robots/agent_{i}.urdf of '{run_dir}' does not load: "
                                     f"{str(exc).splitlines()[0]}") from None
@@ -293,7 +296,8 @@ def live_recording(robots, q0: np.ndarray) -> Recording:
     slots from each arm's reach at q0 in every direction."""
     arms = []
     for i, robot in enumerate(robots, start=1):
-        model = pin.buildModelFromXML(robot.urdf_text)
+        with native_stderr([]):  # urdfdom's notes of the file are the run's warnings
+            model = pin.buildModelFromXML(robot.urdf_text)
         geom = _visual_geometry(i, model, robot.urdf_text, robot.package_dirs)
         arms.append(PlaybackArm(i, robot.name, model, geom, _visuals(geom)))
     # no records: q0 (and the first arm's q0 for the ghosts) only to pose the scene at first

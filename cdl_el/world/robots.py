@@ -520,7 +520,7 @@ _STDERR_LOCK = threading.Lock()
 
 
 @contextlib.contextmanager
-def _native_stderr(out: list[str]) -> Iterator[list[str]]:
+def native_stderr(out: list[str]) -> Iterator[list[str]]:
     """Collect what C++ code (urdfdom, inside Pinocchio) writes to the process's stderr
     while the block runs, into ``out`` (one string), instead of the terminal: Python's
     ``sys.stderr`` never sees it, so it can only be caught at file descriptor 2. Other
@@ -618,7 +618,7 @@ def load_urdf_text(
         text = ET.tostring(root, encoding="unicode")
     printed: list[str] = []
     failure: Exception | None = None
-    with _native_stderr(printed):
+    with native_stderr(printed):
         try:
             model = pin.buildModelFromXML(text)
         except Exception as exc:  # Pinocchio raises plain RuntimeError/ValueError
