@@ -140,6 +140,19 @@ def test_a_urdf_slip_is_named_with_a_fix_that_loads(broken, phrase):
     assert robot.dof == 1
 
 
+def test_an_inertial_urdfdom_cannot_read_is_refused_even_when_the_checks_pass():
+    """A tab between an inertial's numbers (Python's XML parser makes it a space, urdfdom
+    does not): Pinocchio would load the link with no mass; the error names the link."""
+    tip = ('<link name="tip"><inertial><origin xyz="0.1\t0 0"/><mass value="0.5"/><inertia '
+           'ixx="1e-3" ixy="0" ixz="0" iyy="1e-3" iyz="0" izz="1e-3"/></inertial></link>'
+           '<joint name="j2" type="continuous"><parent link="rod"/><child link="tip"/>'
+           '<origin xyz="0.5 0 0"/><axis xyz="0 -1 0"/></joint></robot>')
+    with pytest.raises(RobotError, match=r"could not read an <inertial> .*link 'tip'"):
+        load_urdf_text(PENDULUM.replace("</robot>", tip), "p.urdf")
+    fixed = load_urdf_text(PENDULUM.replace("</robot>", tip.replace("\t", " ")), "p.urdf")
+    assert fixed.model.inertias[2].mass == 0.5
+
+
 def test_a_slip_in_a_visual_does_not_refuse_the_arm(capfd):
     """Pinocchio builds the model whatever a visual says (pybullet's racecar has a mesh
     scale of four numbers): the arm loads, with the same dynamics, and what urdfdom said

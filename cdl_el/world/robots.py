@@ -632,6 +632,16 @@ def load_urdf_text(
         raise RobotError(f"Pinocchio cannot build a model from '{where}': {msg}; fix the "
                          "URDF there") from None
     notes = _urdfdom_notes("".join(printed))  # of a model that loads: the run warns
+    for note in notes:
+        # An <inertial> urdfdom could not read is loaded without it: no mass at all (a tab
+        # between its numbers, which the checks above never see). One without <inertia> is
+        # not that: Pinocchio keeps its mass, as a point.
+        if note.endswith(", its inertial)") and not note.startswith(
+                "Inertial element must have inertia element"):
+            raise RobotError(f"URDF '{where}': urdfdom could not read an <inertial> ({note}), "
+                             "and Pinocchio would load that link without its mass and "
+                             "inertia; write its numbers as plain decimals separated by "
+                             "single spaces")
     for j in range(1, model.njoints):
         if model.joints[j].nv != 1:
             raise RobotError(f"URDF '{where}': joint '{model.names[j]}' has "
