@@ -547,39 +547,39 @@ def native_stderr(out: list[str]) -> Iterator[list[str]]:
             os.close(saved)
 
 
-#: urdfdom's summaries of an error it printed just before ("... for Link [x]").
+#: urdfdom's summaries of an error it printed just before ("... for Link [x]"), and its
+#: generic last words.
 _URDFDOM_SUMMARIES = re.compile(r"Could not parse (visual|collision|inertial|link) element|"
                                 r"joint xml is not initialized correctly|Failed to build tree")
+#: The one inertial slip Pinocchio reads past: it keeps the link's mass, as a point.
+_NO_INERTIA = "Inertial element must have inertia element"
 
 
-def _urdfdom_error(text: str) -> str | None:
-    """The message of the error that made urdfdom refuse the file: the first one printed
-    that is neither a summary nor the reason of a visual's or collision's failure (links
-    are read before joints, and Pinocchio builds a model whatever a visual says)."""
-    messages = [m.strip() for m in re.findall(r"Error:\s*(.+)", text)]
-    for k, message in enumerate(messages):
-        after = messages[k + 1] if k + 1 < len(messages) else ""
-        if _URDFDOM_SUMMARIES.search(message) or re.search(
-                r"Could not parse (visual|collision) element", after):
-            continue
-        return message
-    return messages[0] if messages else None
-
-
-def _urdfdom_notes(text: str) -> tuple[str, ...]:
-    """urdfdom's messages, each once, with the link of the summary that follows a reason
-    ("Could not parse inertial element for Link [x]") folded into the reason."""
-    notes: list[str] = []
+def _urdfdom_findings(text: str) -> list[tuple[str, str | None, str | None]]:
+    """urdfdom's "Error:" messages in ``text`` as (message, link, element), each once: a
+    summary "Could not parse <element> element for Link [<link>]" is folded into the
+    reason printed just before it."""
+    found: list[tuple[str, str | None, str | None]] = []
     folded = False
     for message in (m.strip() for m in re.findall(r"Error:\s*(.+)", text)):
         summary = re.match(r"Could not parse (\w+) element for Link \[([^\]]*)\]", message)
-        if summary and notes and not folded:
-            notes[-1] += f" (link '{summary.group(2)}', its {summary.group(1)})"
+        if summary and found and not folded:
+            found[-1] = (found[-1][0], summary.group(2), summary.group(1))
             folded = True
             continue
         folded = bool(summary)
-        notes.append(message)
-    return tuple(dict.fromkeys(notes))
+        found.append((message, None, None))
+    return list(dict.fromkeys(found))
+
+
+def _urdfdom_error(found: list[tuple[str, str | None, str | None]]) -> str | None:
+    """The message of the error that made urdfdom refuse the file: the first that is
+    neither a summary nor a visual's or collision's (links are read before joints, and
+    Pinocchio builds a model whatever a visual says)."""
+    for message, _, element in found:
+        if element not in ("visual", "collision") and not _URDFDOM_SUMMARIES.search(message):
+            return message
+    return found[0][0] if found else None
 
 
 def load_urdf_text(
@@ -623,21 +623,21 @@ def load_urdf_text(
             model = pin.buildModelFromXML(text)
         except Exception as exc:  # Pinocchio raises plain RuntimeError/ValueError
             failure = exc
+    found = _urdfdom_findings("".join(printed))
     if failure is not None:
         # urdfdom's own message names the element ("Joint [j1] has no known type
         # [revolving]"); Pinocchio's says only that the model is not valid.
-        msg = _urdfdom_error("".join(printed)) or (str(failure).strip().splitlines()[0]
-                                                   if str(failure).strip()
-                                                   else type(failure).__name__)
+        msg = _urdfdom_error(found) or (str(failure).strip().splitlines()[0]
+                                        if str(failure).strip() else type(failure).__name__)
         raise RobotError(f"Pinocchio cannot build a model from '{where}': {msg}; fix the "
                          "URDF there") from None
-    notes = _urdfdom_notes("".join(printed))  # of a model that loads: the run warns
-    for note in notes:
-        # An <inertial> urdfdom could not read is loaded without it: no mass at all (a tab
-        # between its numbers, which the checks above never see). One without <inertia> is
-        # not that: Pinocchio keeps its mass, as a point.
-        if note.endswith(", its inertial)") and not note.startswith(
-                "Inertial element must have inertia element"):
+    # What urdfdom said of a model that loads is a warning of the run ...
+    notes = tuple(message if link is None else f"{message} (link '{link}', its {element})"
+                  for message, link, element in found)
+    for note, (message, _, element) in zip(notes, found, strict=True):
+        # ... except an <inertial> it could not read, which Pinocchio loads without it: no
+        # mass at all (a tab between its numbers, which the checks above never see).
+        if element == "inertial" and message != _NO_INERTIA:
             raise RobotError(f"URDF '{where}': urdfdom could not read an <inertial> ({note}), "
                              "and Pinocchio would load that link without its mass and "
                              "inertia; write its numbers as plain decimals separated by "
