@@ -334,12 +334,12 @@ def _stage_record_figures(out: Path) -> RecordFigures:
 
 def _draw_record_figure(scn: Scenario, records: dict[str, NDArray], name: str,
                         folder: Path) -> None:
-    from cdl_el.app.plots import DPI, make_figures
+    from cdl_el.app.plots import make_figures, save_png
 
     transient, events = figure_context(scn)
     figure = make_figures(records, {"summary": {"transient": transient}, "events": events},
                           only=(name,))[name]
-    figure.savefig(folder / f"{name}.png", dpi=DPI)
+    save_png(figure, folder / f"{name}.png")
 
 
 #: The record figure drawn from layer 1 alone, which every process integrates for the

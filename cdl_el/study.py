@@ -578,6 +578,8 @@ def _write_figures(out: Path, table, keys: list[str]) -> None:
     import numpy as np
     from matplotlib.figure import Figure
 
+    from cdl_el.app.plots import save_png
+
     folder = out / "figures"
     folder.mkdir(exist_ok=True)
     ok = table[table["status"].isin(["completed", "not_converged"])]
@@ -625,7 +627,7 @@ def _write_figures(out: Path, table, keys: list[str]) -> None:
             axes[0].legend(fontsize=8)
         seeds = table["seed"].nunique()
         fig.suptitle(f"{key}: mean over {seeds} seed(s), band from min to max")
-        fig.savefig(folder / f"{_text(key)}.png", dpi=90)
+        save_png(fig, folder / f"{_text(key)}.png", dpi=90)
 
 
 def sweep(config: str | Path | None = None, *, grid: Mapping[str, Sequence[Any]],

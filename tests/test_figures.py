@@ -89,6 +89,46 @@ def test_a_large_network_is_drawn_as_a_band_with_its_worst_agent():
     assert len(labels) == 2 * FIG6_WORST
 
 
+def test_saved_after_one_layout_the_bytes_are_savefigs(tmp_path, monkeypatch):
+    """save_png lays a figure out once and draws it once (savefig draws a laid-out figure
+    twice), and writes exactly the bytes savefig writes, for every figure of a run with
+    events, a transient and a log axis, and for a figure without a layout engine."""
+    import numpy as np
+    from matplotlib.figure import Figure
+
+    from cdl_el.app.plots import make_figures, save_png
+
+    t = np.linspace(0.0, 40.0, 4001)
+    q_leader = np.stack([0.8 * np.sin(t), 0.5 * np.cos(0.7 * t), 0.3 * np.sin(1.3 * t)], 1)
+    offset = np.array([0.05, 0.2, -0.1])
+    q = q_leader[:, None, :] + offset[:, None] * np.exp(-0.2 * t)[:, None, None]
+    decay = np.exp(-t)[:, None] * np.array([1.0, 2.0, 3.0]) + 1e-12
+    tr = {"t": t, "q": q, "q_leader": q_leader, "W_norm": 40.0 * (1 - np.exp(-t))[:, None,
+          None] * np.ones((1, 3, 3)), "chi_error": decay, "A_error": 3 * decay}
+    H = np.sin(t)[:, None, None] * np.ones((1, 3, 3))
+    orbit = {"t": t, "H_hat": 1.01 * H, "H_rnea": H}
+    metrics = {"summary": {"transient": 8.0, "tail_duration": 10.0},
+               "events": [{"kind": "payload", "mass": 2.0, "agent": 1, "t_applied": 20.0}]}
+    draws = []
+    original = Figure.draw
+    monkeypatch.setattr(Figure, "draw", lambda self, r: (draws.append(self), original(self, r)))
+    for name, fig in make_figures(tr, metrics, orbit).items():
+        fig.savefig(tmp_path / f"{name}.savefig.png", dpi=110)
+        assert len(draws) == 2, name  # the layout's draw, then the real one
+        draws.clear()
+        mine = make_figures(tr, metrics, orbit, only=(name,))[name]
+        save_png(mine, tmp_path / f"{name}.png")
+        assert len(draws) == 1 and mine.get_layout_engine() is None, name
+        draws.clear()
+        assert (tmp_path / f"{name}.png").read_bytes() == \
+            (tmp_path / f"{name}.savefig.png").read_bytes(), name
+    plain = Figure(figsize=(3, 2))
+    plain.subplots().plot([0, 1], [1, 0])
+    plain.savefig(tmp_path / "plain.savefig.png", dpi=90)
+    save_png(plain, tmp_path / "plain.png", dpi=90)
+    assert (tmp_path / "plain.png").read_bytes() == (tmp_path / "plain.savefig.png").read_bytes()
+
+
 def test_record_figures_are_claimed_once_from_either_end(tmp_path):
     """A record figure goes to whoever claims it first, and only to them: the rendering
     process takes them in order, the caller from the last one; nothing is left to claim

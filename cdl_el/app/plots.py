@@ -108,20 +108,20 @@ def write_figures(folder: Path, ev: Evaluation, processes: int | None = None,
         for names in loads[1:]:
             def draw(names: list[str] = names) -> None:
                 for name in names:
-                    figures[name].savefig(paths[name], dpi=DPI)
+                    save_png(figures[name], paths[name])
 
             children.append((in_child(draw), names))
     else:
         loads = [list(figures)]
     try:
         for name in loads[0]:
-            figures[name].savefig(paths[name], dpi=DPI)
+            save_png(figures[name], paths[name])
     finally:
         statuses = [(reap(pid), names) for pid, names in children]
     for status, names in statuses:
         for name in names:
             if status != 0 or not paths[name].is_file():
-                figures[name].savefig(paths[name], dpi=DPI)
+                save_png(figures[name], paths[name])
     return list(paths.values())
 
 
@@ -158,6 +158,31 @@ LINESTYLES = ("-", "--", "-.", ":")
 MAX_AGENT_LINES = 10
 #: Agents of a larger network in the learned-dynamics figure: the ones furthest off.
 FIG6_WORST = 5
+
+
+def save_png(figure: Figure, path: Path, dpi: float = DPI) -> None:
+    """Save ``figure`` as a PNG at ``dpi``, its layout computed once.
+
+    ``savefig`` draws a figure that has a layout engine twice: once with rendering disabled,
+    which runs the layout, then for real. Here the constrained layout runs first on the
+    figure's own Agg canvas at the saved resolution, and is then kept as it is, so that
+    ``savefig`` draws only once: the same bytes, with about a sixth less time per figure
+    (the layout itself, every text's extent, is most of what remains). The figure keeps the
+    layout it was saved with (no engine) afterwards.
+    """
+    import matplotlib
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    engine = figure.get_layout_engine()
+    if engine is not None:
+        FigureCanvasAgg(figure)
+        figure.set_dpi(dpi)
+        engine.execute(figure)
+        # None is "no engine" unless the rc parameters name one; they must not here.
+        with matplotlib.rc_context({"figure.autolayout": False,
+                                    "figure.constrained_layout.use": False}):
+            figure.set_layout_engine(None)
+    figure.savefig(path, dpi=dpi)
 
 
 def _decimated(t: np.ndarray) -> slice:
