@@ -87,7 +87,7 @@ def reuse_run(tmp_path_factory, paper_run) -> dict:
     """100 s with the paper run's learned models, weights frozen."""
     out = tmp_path_factory.mktemp("reuse") / "run"
     assert run_cli(["--reuse", str(paper_run["dir"]), "--duration", "100", "--out",
-                    str(out)]) == 0
+                    str(out), "--no-figures"]) == 0
     return load_run(out)
 
 
@@ -96,5 +96,13 @@ def pd_run(tmp_path_factory) -> dict:
     """100 s of the PD-only baseline (What = 0, no adaptation): it does not track, and says
     so (exit 4, not_converged)."""
     out = tmp_path_factory.mktemp("pd") / "run"
-    assert run_cli(["--controller", "pd", "--duration", "100", "--out", str(out)]) == 4
+    assert run_cli(["--controller", "pd", "--duration", "100", "--out", str(out),
+                    "--no-figures"]) == 4
     return load_run(out)
+
+
+def pytest_collection_modifyitems(config, items) -> None:
+    """The long tests (marked ``slow``) first, in file order: pytest-xdist hands the tests
+    out in this order, so the suite ends on short tests that fill both workers instead of
+    one long run with the other worker idle."""
+    items.sort(key=lambda item: item.get_closest_marker("slow") is None)

@@ -85,7 +85,7 @@ def test_reuse_after_a_restart_tracks_like_live_learning(paper_best_run, tmp_pat
     RMS error over its last two periods."""
     out = tmp_path / "restart"
     assert run_cli(["--reuse", str(paper_best_run["dir"]), "--duration", "100", "--set",
-                    "leader.time_offset=2.0", "--out", str(out)]) == 0
+                    "leader.time_offset=2.0", "--out", str(out), "--no-figures"]) == 0
     reused = load_run(out)
     assert reused["metrics"]["mode"] == "frozen"
     assert np.all(tail_rms(reused) <= 1.2 * tail_rms(paper_best_run)), (
@@ -109,3 +109,24 @@ def test_reuse_tracks_like_adaptive_and_beats_pd(paper_run, reuse_run, pd_run):
     assert np.all(pd >= 20 * reuse), (pd, reuse)
     assert reuse_run["metrics"]["mode"] == "frozen"
     assert pd_run["metrics"]["status"] == "not_converged"  # the baseline says it fails
+
+
+def test_the_default_run_writes_the_papers_figures(paper_run):
+    """The default run's five figures (figs. 3-6 of the paper and the estimator errors) are
+    PNG files of the size their figures declare at the saved resolution."""
+    import struct
+
+    from cdl_el.app.plots import DPI, make_figures
+
+    folder = paper_run["dir"] / "figures"
+    names = {"fig3_tracking_error", "fig4_joint_tracking", "fig5_weight_convergence",
+             "fig6_learned_dynamics", "estimator_errors"}
+    assert {p.stem for p in folder.glob("*.png")} == names
+    with np.load(paper_run["dir"] / "orbit.npz") as f:
+        orbit = {k: f[k] for k in f.files}
+    figures = make_figures(paper_run["traj"], paper_run["metrics"], orbit)
+    for name in names:
+        data = (folder / f"{name}.png").read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n", name
+        size = struct.unpack(">II", data[16:24])  # the IHDR chunk: width, height [px]
+        assert size == tuple(round(x * DPI) for x in figures[name].get_size_inches()), name

@@ -138,7 +138,9 @@ def test_remote_scheduler_survives_a_killed_worker_and_resumes(tmp_path):
                  "--no-nanny", "--dashboard-address", ":0"], cwd=tmp_path, env=env,
                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
         out = tmp_path / "study"
-        cmd = [sys.executable, "-m", "cdl_el", "sweep", *GRID, "--seeds", "0,1",
+        # 4 cases of 30 s, with their figures: long enough next to the rerun's start-up that
+        # skipping is told from running, and a worker dies with cases still to run.
+        cmd = [sys.executable, "-m", "cdl_el", "sweep", *GRID,
                "--duration", "30", "--heterogeneity", "0.2", "--scheduler", address,
                "--out", str(out), "--quiet"]
         started = time.perf_counter()
@@ -152,7 +154,7 @@ def test_remote_scheduler_survives_a_killed_worker_and_resumes(tmp_path):
         first = time.perf_counter() - started
         assert sweep.returncode == 0, err
         table = pd.read_csv(out / "results.csv")
-        assert len(table) == 8 and (table["status"] == "completed").all()
+        assert len(table) == 4 and (table["status"] == "completed").all()
         assert all((out / "cases" / c / "case.json").exists() for c in table["case"])
         started = time.perf_counter()
         again = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True,
@@ -210,7 +212,7 @@ def test_ctrl_c_leaves_a_consistent_table(tmp_path):
     every case, the finished one completed, the rest interrupted; rerunning resumes."""
     out = tmp_path / "study"
     cmd = [sys.executable, "-m", "cdl_el", "sweep", "--grid",
-           "controller.lambda=1,2,3,4,5,6", "--duration", "30", "--no-figures", "--out",
+           "controller.lambda=1,2,3,4,5,6", "--duration", "15", "--no-figures", "--out",
            str(out), "--quiet", "--workers", "2"]
     # As from a terminal: SIGINT at its default in the sweep, even when this suite runs with
     # it ignored (a background job of a script), which the sweep would rightly leave alone.
