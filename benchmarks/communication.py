@@ -95,6 +95,8 @@ def main(argv: list[str] | None = None) -> int:
 def _plot(rows: list[dict], path: Path) -> None:
     from matplotlib.figure import Figure
 
+    from cdl_el.app.plots import save_png
+
     fig = Figure(figsize=(12, 7.2), layout="constrained")
     axes = fig.subplots(2, 2, squeeze=False)
     styles = {"predict": ("tab:blue", "-o"), "zero_order": ("tab:red", "--s")}
@@ -124,7 +126,7 @@ def _plot(rows: list[dict], path: Path) -> None:
         axes[0, col].legend(fontsize=8)
         axes[1, col].legend(fontsize=8)
     fig.suptitle("Layer 1 over an imperfect network: the paper scenario, 300 s")
-    fig.savefig(path, dpi=90)
+    save_png(fig, path, dpi=90)
 
 
 if __name__ == "__main__":

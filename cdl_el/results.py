@@ -29,6 +29,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from cdl_el import config as config_mod
+from cdl_el.blas import one_blas_thread
 from cdl_el.errors import RunDirectoryError
 from cdl_el.learner import learned
 from cdl_el.learner.consolidation import consolidate
@@ -375,6 +376,7 @@ def predraw_record_figures(scn: Scenario, own: SimulationResult, out: Path
     return pending
 
 
+@one_blas_thread
 def start_record_figures(scn: Scenario, res: SimulationResult, out: Path,
                          pending: RecordFigures | None = None) -> RecordFigures | None:
     """Start rendering the figures drawn from the records alone (tracking, joints, weights,
@@ -418,8 +420,10 @@ def start_record_figures(scn: Scenario, res: SimulationResult, out: Path,
     return pending
 
 
+@one_blas_thread
 def evaluate(scn: Scenario, res: SimulationResult, mode: str) -> Evaluation:
-    """True H, tracking and learning figures for a finished (or partial) run."""
+    """True H, tracking and learning figures for a finished (or partial) run (with one BLAS
+    thread: :data:`cdl_el.blas.one_blas_thread`)."""
     cfg = scn.config
     leader, plant = scn.leader, scn.plant
     chi = _leader_states(leader, res.t)

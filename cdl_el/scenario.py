@@ -17,6 +17,7 @@ from numpy.typing import NDArray
 
 from cdl_el import config as config_mod
 from cdl_el import design
+from cdl_el.blas import one_blas_thread
 from cdl_el.communication import Channel, build_channel, check_graph_events
 from cdl_el.communication import settings as communication_settings
 from cdl_el.config import AUTO
@@ -507,8 +508,10 @@ def _rounded(x: NDArray) -> list[float]:
     return [float(f"{v:.4g}") for v in np.asarray(x, dtype=float)]
 
 
+@one_blas_thread
 def build(cfg: dict[str, Any]) -> Scenario:
-    """Load the robots and build leader, graph, network and gains.
+    """Load the robots and build leader, graph, network and gains (with one BLAS thread:
+    :data:`cdl_el.blas.one_blas_thread`).
 
     ``cfg`` is not modified: the scenario holds a resolved copy (every default and every
     "auto" value filled in), which is what a run records in config.toml.

@@ -96,13 +96,13 @@ def pd_run(tmp_path_factory) -> dict:
     """100 s of the PD-only baseline (What = 0, no adaptation): it does not track, and says
     so (exit 4, not_converged)."""
     out = tmp_path_factory.mktemp("pd") / "run"
-    assert run_cli(["--controller", "pd", "--duration", "100", "--out", str(out),
-                    "--no-figures"]) == 4
+    assert run_cli(["--controller", "pd", "--duration", "100", "--out", str(out)]) == 4
     return load_run(out)
 
 
 def pytest_collection_modifyitems(config, items) -> None:
-    """The long tests (marked ``slow``) first, in file order: pytest-xdist hands the tests
-    out in this order, so the suite ends on short tests that fill both workers instead of
-    one long run with the other worker idle."""
+    """The long tests (marked ``slow``) first, in file order. Under ``--dist loadgroup``
+    pytest-xdist hands out the ``xdist_group`` units first (the largest first), then the
+    other tests in this order: the suite ends on short tests that fill both workers instead
+    of one long run beside an idle worker."""
     items.sort(key=lambda item: item.get_closest_marker("slow") is None)

@@ -62,7 +62,8 @@ def test_state_error_converges_exponentially():
     exponentially: log-error falls linearly with a rate of at least 0.5 per second."""
     graph = Graph(5, paper_tree_edges())
     leader = Leader(A0, [0, 0.8, 0.8, 0])
-    # RK4 at 5 ms (the errors at 20 s agree with 1 ms to 7 digits): 40 s in 8000 steps.
+    # RK4 at 5 ms, 40 s in 8000 steps: the worst error after 20 s agrees with 1 ms to 7
+    # digits; at 40 s RK4's floor, 3e-11 (1 ms: 3e-12), is far below the 1e-7 bound.
     t, chihat, Ahat = integrate(graph, leader, 40.0, dt=5e-3, every=20)
     chi_err = np.linalg.norm(chihat - leader.state(t)[:, None, :], axis=2).max(axis=1)
     A_err = np.linalg.norm(Ahat - A0, axis=(2, 3)).max(axis=1)

@@ -89,44 +89,57 @@ def test_a_large_network_is_drawn_as_a_band_with_its_worst_agent():
     assert len(labels) == 2 * FIG6_WORST
 
 
-def test_saved_after_one_layout_the_bytes_are_savefigs(tmp_path, monkeypatch):
+# The rc settings that touch layout or saving: the full suite's (a few seconds each).
+@pytest.mark.parametrize("rc", [{}, *(pytest.param(rc, marks=pytest.mark.slow) for rc in (
+    {"figure.autolayout": True}, {"savefig.bbox": "tight"}, {"figure.dpi": 200}))])
+def test_saved_after_one_layout_the_bytes_are_savefigs(tmp_path, monkeypatch, rc):
     """save_png lays a figure out once and draws it once (savefig draws a laid-out figure
-    twice), and writes exactly the bytes savefig writes, for every figure of a run with
-    events, a transient and a log axis, and for a figure without a layout engine."""
+    twice), and writes exactly the bytes savefig writes, under the rc settings that touch
+    layout or saving too, for a figure of a run with events, a transient and log axes, and
+    for a figure without a layout engine; the figure keeps its engine and dpi, so saving it
+    again at another dpi gives savefig's bytes at that dpi."""
+    import matplotlib
     import numpy as np
     from matplotlib.figure import Figure
 
     from cdl_el.app.plots import make_figures, save_png
 
-    t = np.linspace(0.0, 40.0, 4001)
+    t = np.linspace(0.0, 40.0, 401)
     q_leader = np.stack([0.8 * np.sin(t), 0.5 * np.cos(0.7 * t), 0.3 * np.sin(1.3 * t)], 1)
-    offset = np.array([0.05, 0.2, -0.1])
-    q = q_leader[:, None, :] + offset[:, None] * np.exp(-0.2 * t)[:, None, None]
-    decay = np.exp(-t)[:, None] * np.array([1.0, 2.0, 3.0]) + 1e-12
-    tr = {"t": t, "q": q, "q_leader": q_leader, "W_norm": 40.0 * (1 - np.exp(-t))[:, None,
-          None] * np.ones((1, 3, 3)), "chi_error": decay, "A_error": 3 * decay}
-    H = np.sin(t)[:, None, None] * np.ones((1, 3, 3))
-    orbit = {"t": t, "H_hat": 1.01 * H, "H_rnea": H}
-    metrics = {"summary": {"transient": 8.0, "tail_duration": 10.0},
+    q = q_leader[:, None, :] + np.array([0.05, -0.1])[:, None] * np.exp(-0.2 * t)[:, None,
+                                                                                 None]
+    decay = np.exp(-t)[:, None] * np.array([1.0, 2.0]) + 1e-12
+    tr = {"t": t, "q": q, "q_leader": q_leader, "chi_error": decay, "A_error": 3 * decay}
+    metrics = {"summary": {"transient": 8.0},
                "events": [{"kind": "payload", "mass": 2.0, "agent": 1, "t_applied": 20.0}]}
     draws = []
     original = Figure.draw
     monkeypatch.setattr(Figure, "draw", lambda self, r: (draws.append(self), original(self, r)))
-    for name, fig in make_figures(tr, metrics, orbit).items():
-        fig.savefig(tmp_path / f"{name}.savefig.png", dpi=110)
-        assert len(draws) == 2, name  # the layout's draw, then the real one
+    name = "estimator_errors"  # two log panels, the transient, an event, a figure legend
+    with matplotlib.rc_context(rc):
+        theirs = make_figures(tr, metrics, only=(name,))[name]
+        theirs.savefig(tmp_path / "savefig.png", dpi=110)
+        assert len(draws) == 2  # the layout's draw, then the real one
         draws.clear()
-        mine = make_figures(tr, metrics, orbit, only=(name,))[name]
-        save_png(mine, tmp_path / f"{name}.png")
-        assert len(draws) == 1 and mine.get_layout_engine() is None, name
-        draws.clear()
-        assert (tmp_path / f"{name}.png").read_bytes() == \
-            (tmp_path / f"{name}.savefig.png").read_bytes(), name
-    plain = Figure(figsize=(3, 2))
-    plain.subplots().plot([0, 1], [1, 0])
-    plain.savefig(tmp_path / "plain.savefig.png", dpi=90)
-    save_png(plain, tmp_path / "plain.png", dpi=90)
-    assert (tmp_path / "plain.png").read_bytes() == (tmp_path / "plain.savefig.png").read_bytes()
+        mine = make_figures(tr, metrics, only=(name,))[name]
+        engine, figure_dpi = mine.get_layout_engine(), mine.dpi
+        save_png(mine, tmp_path / "mine.png")
+        if not rc:
+            assert len(draws) == 1
+        assert (tmp_path / "mine.png").read_bytes() == (tmp_path / "savefig.png").read_bytes()
+        assert mine.get_layout_engine() is engine and mine.dpi == figure_dpi
+        save_png(mine, tmp_path / "mine_200.png", dpi=200)
+        fresh = make_figures(tr, metrics, only=(name,))[name]
+        fresh.savefig(tmp_path / "savefig_200.png", dpi=200)
+        assert (tmp_path / "mine_200.png").read_bytes() == \
+            (tmp_path / "savefig_200.png").read_bytes()
+        for saved, save in (("plain_savefig.png", lambda f, p: f.savefig(p, dpi=90)),
+                            ("plain.png", lambda f, p: save_png(f, p, dpi=90))):
+            plain = Figure(figsize=(3, 2))  # no engine (with figure.autolayout: tight's)
+            plain.subplots().plot([0, 1], [1, 0])
+            save(plain, tmp_path / saved)
+        assert (tmp_path / "plain.png").read_bytes() == \
+            (tmp_path / "plain_savefig.png").read_bytes()
 
 
 def test_record_figures_are_claimed_once_from_either_end(tmp_path):

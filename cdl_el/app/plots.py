@@ -161,28 +161,43 @@ FIG6_WORST = 5
 
 
 def save_png(figure: Figure, path: Path, dpi: float = DPI) -> None:
-    """Save ``figure`` as a PNG at ``dpi``, its layout computed once.
+    """Save ``figure`` as a PNG at ``dpi`` [dots per inch], laid out once.
 
     ``savefig`` draws a figure that has a layout engine twice: once with rendering disabled,
-    which runs the layout, then for real. Here the constrained layout runs first on the
-    figure's own Agg canvas at the saved resolution, and is then kept as it is, so that
-    ``savefig`` draws only once: the same bytes, with about a sixth less time per figure
-    (the layout itself, every text's extent, is most of what remains). The figure keeps the
-    layout it was saved with (no engine) afterwards.
+    which runs the layout, then for real. Here the figure's engine (the constrained layout
+    of :func:`make_figures`) runs first, on an Agg canvas at the saved resolution, and is
+    off while ``savefig`` draws, so the figure is drawn once: the same bytes, with about a
+    sixth less time per figure (the layout itself, every text's extent, is about half of
+    what remains). The engine and the figure's dpi are given back afterwards. A figure on
+    a canvas of its own (pyplot's, a GUI's) is left to ``savefig``.
     """
+    import contextlib
+
     import matplotlib
+    from matplotlib.backend_bases import FigureCanvasBase
     from matplotlib.backends.backend_agg import FigureCanvasAgg
 
     engine = figure.get_layout_engine()
-    if engine is not None:
+    canvas = type(figure.canvas)
+    if engine is None or canvas not in (FigureCanvasBase, FigureCanvasAgg):
+        figure.savefig(path, dpi=dpi)
+        return
+    if canvas is FigureCanvasBase:  # a figure made without pyplot: give it Agg's renderer
         FigureCanvasAgg(figure)
-        figure.set_dpi(dpi)
-        engine.execute(figure)
-        # None is "no engine" unless the rc parameters name one; they must not here.
+    original_dpi = figure.dpi
+    figure.set_dpi(dpi)
+    try:
+        if figure.axes:  # as Figure.draw runs the engine
+            with contextlib.suppress(ValueError):
+                engine.execute(figure)
+        # None is "no engine" only while the rc parameters name none.
         with matplotlib.rc_context({"figure.autolayout": False,
                                     "figure.constrained_layout.use": False}):
             figure.set_layout_engine(None)
-    figure.savefig(path, dpi=dpi)
+        figure.savefig(path, dpi=dpi)
+    finally:
+        figure.set_layout_engine(engine)
+        figure.set_dpi(original_dpi)
 
 
 def _decimated(t: np.ndarray) -> slice:

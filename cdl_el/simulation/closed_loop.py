@@ -28,8 +28,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
-from threadpoolctl import threadpool_limits
 
+from cdl_el.blas import one_blas_thread
 from cdl_el.communication import Channel
 from cdl_el.config import learning_window
 from cdl_el.graph import Graph
@@ -289,7 +289,7 @@ class ClosedLoop:
         # loop: the loop's own Python costs as much as a stage's arithmetic.
         every_step_special = channel is not None or draw is not None
         step = 0
-        with threadpool_limits(limits=1, user_api="blas"):
+        with one_blas_thread:
             while True:
                 if 2 * (step - block_start) + 2 >= block_rows:
                     block_start = step

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from cdl_el.blas import one_blas_thread
 from cdl_el.communication import Channel
 from cdl_el.graph import Graph
 from cdl_el.leader import Leader
@@ -109,6 +110,7 @@ class ReferenceResult:
     steps: int
 
 
+@one_blas_thread  # as the fast path's loop (cdl_el.blas)
 def simulate(plant: Plant, leader: Leader, graph: Graph, network: LatticeRBF, gains: Gains,
              q0: NDArray, dq0: NDArray, duration: float, dt: float = 1e-3,
              record_every: int = 10, adapt: bool = True,
