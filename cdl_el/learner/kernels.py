@@ -578,6 +578,31 @@ def compile_stage_kernel() -> float:
     return time.perf_counter() - started
 
 
+def _fits_stage_signature(array: object, dtype: type) -> bool:
+    """Whether ``array`` is what STAGE_SIGNATURE's arrays say: a 1-D, C-contiguous,
+    aligned ndarray of ``dtype``."""
+    return (isinstance(array, np.ndarray) and array.dtype == dtype and array.ndim == 1
+            and array.flags.c_contiguous and array.flags.aligned)
+
+
+def stage_entry(fw: NDArray, iw: NDArray, acc: NDArray):
+    """:func:`stage_kernel` for the hot loop: its compiled entry point for
+    :data:`STAGE_SIGNATURE` (compiled or loaded if need be), called without numba's
+    dispatcher, which resolves the five arguments' types anew at every call (about 0.25 us a
+    call, 5 % of a paper stage); the dispatcher itself if ``fw``, ``iw`` or ``acc`` (a
+    sample of the plant's q'') do not fit the signature.
+
+    The entry point does not check its arguments (an int64 array would be read as float64,
+    strides ignored): the caller passes the workspace buffers ``fw`` and ``iw`` it was
+    given, and q'' of the same kind as ``acc``, the plant's fresh vectors.
+    """
+    compile_stage_kernel()
+    if not (_fits_stage_signature(fw, np.float64) and _fits_stage_signature(iw, np.int64)
+            and _fits_stage_signature(acc, np.float64)):
+        return stage_kernel
+    return stage_kernel.get_overload(STAGE_SIGNATURE)
+
+
 @njit(cache=True)
 def stage_kernel(fw, iw, acc, stage, step) -> int:
     """Everything one RK4 stage needs besides the plant, for every agent.

@@ -255,7 +255,6 @@ class ClosedLoop:
         xq, xdq, tau = fv["xs"][: N * n], fv["xs"][N * n : 2 * N * n], fv["tau"]
         status, message = "completed", ""
         accel = self.plant.bind(xq, xdq, tau, (lo, hi))  # the plant: q'' at the stage state
-        kernel = kn.stage_kernel
         noise_now = fv["noise"]
         draw = noise.draw if noise is not None else None
         if channel is not None:
@@ -268,8 +267,7 @@ class ClosedLoop:
         # Compile (or load from numba's cache) the kernel and the plant's own compiled
         # parts before the clock starts: compile time is not simulation time.
         compiling = time.perf_counter()
-        kn.compile_stage_kernel()
-        accel()
+        kernel = kn.stage_entry(fw, iw, accel())
         compile_time = time.perf_counter() - compiling
         started = time.perf_counter()
         step = 0
