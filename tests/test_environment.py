@@ -189,6 +189,30 @@ def test_torque_limit_clips_what_the_arm_receives():
     assert np.allclose(plant.acceleration_per_agent(q[None], dq[None], tau[None])[0], want)
 
 
+def test_hot_loops_q_dd_under_water_with_limits_is_aba_at_the_felt_torque():
+    """The plant's bound q'' (the hot loop's: one compiled call writes the torque the arms
+    feel, then ABA) of two UR5 under water with a surface, friction and torque limits is
+    ABA at clip(tau) + tau_env(q, q') of SPEC 7 written out here, at every call, for the
+    buffers' contents at that call."""
+    robots = [load_robot("ur5"), load_robot("ur5")]
+    env = {"preset": "underwater", "surface": 0.3, "joint_friction": True}
+    limit = np.array(robots[0].model.effortLimit)
+    plant = Plant(robots, Environment(**env), torque_limit=np.stack([limit, limit]))
+    q, dq, tau = np.zeros(12), np.zeros(12), np.zeros(12)
+    accel = plant.bind(q, dq, tau)
+    rng = np.random.default_rng(9)
+    for _ in range(3):
+        q[:], dq[:] = rng.uniform(-1, 1, 12), rng.uniform(-1, 1, 12)
+        tau[:] = rng.uniform(-2, 2, 12) * np.tile(limit, 2)
+        got = accel()
+        for i, robot in enumerate(robots):
+            m, block = robot.model, slice(6 * i, 6 * i + 6)
+            felt = np.clip(tau[block], -limit, limit) + spec_environment_torque(
+                m, q[block], dq[block], env)
+            want = pin.aba(m, m.createData(), q[block], dq[block], felt)
+            np.testing.assert_allclose(got[block], want, rtol=1e-9, atol=1e-9)
+
+
 def test_friction_on_an_arm_without_any_warns(tmp_path, capsys):
     """joint_friction on a URDF whose joints declare zero damping and friction (the stock
     UR5): the run says, in one warning line, that nothing changed."""

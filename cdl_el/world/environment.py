@@ -43,6 +43,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass
 from typing import Any
 
+import numba
 import numpy as np
 import pinocchio as pin
 from numpy.typing import NDArray
@@ -327,10 +328,17 @@ class EnvironmentForces:
         # would compile applied_torque again at a run's start instead of loading the
         # signature precompiled at install (SIGNATURES).
         limit = np.array(np.broadcast_to(limit, (N, n)), dtype=float, order="C")
-        kinds, parents, table, params = self.kinds, self.parents, self.table, self.params
+        args = (self.kinds, self.parents, self.table, self.params, limit, *views)
+        # The compiled entry point for these arguments' exact types, called without numba's
+        # dispatcher, which would resolve the nine types again at every call (about 12 % of
+        # the call): every call passes these same arrays.
+        signature = tuple(numba.typeof(a) for a in args)
+        if signature not in {tuple(s) for s in applied_torque.signatures}:
+            applied_torque.compile(signature)
+        entry = applied_torque.get_overload(signature)
 
         def apply() -> None:
-            applied_torque(kinds, parents, table, params, limit, *views)
+            entry(*args)
 
         return apply
 
