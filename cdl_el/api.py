@@ -263,6 +263,7 @@ def execute(options: RunOptions, scenario: Scenario | None = None, *,
     from cdl_el.learner import learned
     from cdl_el.results import (
         evaluate,
+        evaluate_ahead,
         load_learned_models,
         predraw_record_figures,
         start_record_figures,
@@ -291,12 +292,19 @@ def execute(options: RunOptions, scenario: Scenario | None = None, *,
     loop = scn.closed_loop(W0=W0, adapt=(mode == "adaptive"), centers0=centers0)
     best = mode == "adaptive" and cfg["learning"]["consolidation"] == "best"
     channel = scn.channel()
-    predrawn = None
+    predrawn = head_start = None
 
-    def idle(own: SimulationResult) -> None:
-        """While the other processes finish their arms: the figures' imports, and the
-        figure of layer 1, whose records this process has for every agent."""
-        nonlocal predrawn
+    def idle(own: SimulationResult, share: tuple[int, int]) -> None:
+        """While the other processes finish their arms: what the evaluation needs of this
+        process's own share, then the figures' imports and the figure of layer 1, whose
+        records this process has for every agent."""
+        nonlocal predrawn, head_start
+        try:
+            head_start = evaluate_ahead(scn, own, share, mode)
+        except Exception:  # evaluated with the rest instead (where a real failure shows)
+            head_start = None
+        if not options.figures:
+            return
         _import_plotting()
         try:
             predrawn = predraw_record_figures(scn, own, out)
@@ -310,7 +318,7 @@ def execute(options: RunOptions, scenario: Scenario | None = None, *,
                        should_stop=should_stop, monitor=monitor, timeline=scn.timeline(channel),
                        leakage_off_at=scn.window[0] if best else None,
                        noise=scn.sensor_noise(), channel=channel, processes=scn.processes(),
-                       idle=idle if options.figures else None)
+                       idle=idle)
         if progress is not None and res.status != "completed":
             progress(duration, duration)  # the end, for a progress bar to close
         evaluating = time.perf_counter()
@@ -321,7 +329,7 @@ def execute(options: RunOptions, scenario: Scenario | None = None, *,
             predrawn.discard()
         raise
     try:
-        ev = evaluate(scn, res, mode)
+        ev = evaluate(scn, res, mode, head_start)
     except BaseException:
         if early is not None:
             early.discard()

@@ -14,6 +14,7 @@ The true H is computed here, after the run, from the recorded states (evaluation
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import platform
@@ -61,14 +62,21 @@ class Evaluation:
     orbit: dict[str, NDArray]
 
 
-def versions() -> dict[str, str]:
+@functools.cache
+def _versions() -> tuple[tuple[str, str], ...]:
     out = {"python": platform.python_version()}
     for dist in ("cdl-el", "pin", "numpy", "scipy", "numba", "matplotlib", "yourdfpy"):
         try:
             out[dist] = metadata.version(dist)
         except metadata.PackageNotFoundError:
             out[dist] = "not installed"
-    return out
+    return tuple(out.items())
+
+
+def versions() -> dict[str, str]:
+    """The versions of Python and of the packages a run's numbers depend on (read once per
+    process: the packages' metadata takes tens of milliseconds to parse)."""
+    return dict(_versions())
 
 
 def relative_rms(estimate: NDArray, truth: NDArray, axis: int = 0) -> NDArray:
@@ -420,13 +428,111 @@ def start_record_figures(scn: Scenario, res: SimulationResult, out: Path,
     return pending
 
 
+def _window_mask(res: SimulationResult) -> NDArray:
+    """The records inside the learning window [t_a, t_b]."""
+    return (res.t >= res.window[0] - 1e-9) & (res.t <= res.window[1] + 1e-9)
+
+
+def _saved_model(scn: Scenario, res: SimulationResult, mode: str, win: NDArray,
+                 i: int) -> learned.LearnedModel | None:
+    """Agent ``i``'s learned model as saved: its consolidated weights over the window
+    (adaptive), the weights it ran with (frozen), or None (PD learns nothing)."""
+    W_used = {"adaptive": res.W_bar, "frozen": res.W_final, "pd": None}[mode]
+    if W_used is None:
+        return None
+    centers = res.extra.get("centers")
+    method = scn.config["learning"]["consolidation"] if mode == "adaptive" else "frozen"
+    robot = scn.robots[i]
+    model = learned.from_network(
+        scn.network, W_used[i].copy(), centers[i] if centers is not None else None,
+        robot=robot.name, urdf=str(robot.source), agent=i + 1,
+        window=res.window if mode == "adaptive" else (0.0, 0.0))
+    if mode == "adaptive":
+        # The learner's own signals over the window (consolidation.py).
+        model.weights = consolidate(method, model.weights, pack_z(
+            res.q[win, i], res.dq[win, i]), res.tau[win, i], model.centers, model.eta)
+    model.meta["consolidation"] = method
+    return model
+
+
+def _orbit_truth(scn: Scenario, res: SimulationResult, chi: NDArray, win: NDArray
+                 ) -> dict[str, NDArray]:
+    """The leader's orbit over the learning window (all records if it has none) and the
+    plant's inverse dynamics there, as it was at the window's end: ``t``, ``q``, ``dq``,
+    ``H_rnea`` (T, N, n) and, in a world with a term of its own, ``H_air`` (the same arms
+    in air). The plant is left as at the last record."""
+    leader, plant = scn.leader, scn.plant
+    t_orbit = res.t[win] if win.any() else res.t
+    chi_o = chi[win] if win.any() else chi
+    qo, dqo, ddqo = leader.reference(chi_o)
+    # The saved model against the plant as it was at the end of its learning window.
+    scn.world_at(float(t_orbit[-1]) if len(t_orbit) else 0.0)
+    truth = {"t": t_orbit, "q": qo, "dq": dqo,
+             "H_rnea": plant.inverse_dynamics_all(qo, dqo, ddqo)}
+    if _has_environment_term(scn):
+        # The same arms in air: what the learner would have learned had it modelled the
+        # arm and not its world.
+        truth["H_air"] = np.stack([plant.inverse_dynamics(i, qo, dqo, ddqo, environment=False)
+                                   for i in range(scn.N)], 1)
+    scn.world_at(float(res.t[-1]) if len(res.t) else 0.0)
+    return truth
+
+
+@dataclass(eq=False)
+class HeadStart:
+    """The parts of :func:`evaluate` that one process's own result already fixes, computed
+    while the other processes finish their arms (:func:`evaluate_ahead`): the leader's
+    states at the records, the orbit and the plant's inverse dynamics there, and the saved
+    models of the process's own agents with their predictions on the orbit. The same
+    numbers, bit for bit, as :func:`evaluate` computes from the whole run, which takes them
+    from here when the run has the same records and learning window."""
+
+    mode: str
+    t: NDArray
+    window: tuple[float, float]
+    chi: NDArray
+    truth: dict[str, NDArray]
+    #: Per own agent (0-based): its saved model and that model's H on the orbit.
+    models: dict[int, learned.LearnedModel]
+    H_hat: dict[int, NDArray]
+
+    def fits(self, res: SimulationResult, mode: str) -> bool:
+        """Whether this was computed for the run ``res`` ends as (the same records: a stop
+        or a divergence in another process cuts them) and the same mode."""
+        return (mode == self.mode and tuple(res.window) == self.window
+                and len(res.t) == len(self.t) and np.array_equal(res.t, self.t))
+
+
 @one_blas_thread
-def evaluate(scn: Scenario, res: SimulationResult, mode: str) -> Evaluation:
+def evaluate_ahead(scn: Scenario, own: SimulationResult, share: tuple[int, int],
+                   mode: str) -> HeadStart:
+    """:class:`HeadStart` from the result ``own`` of the process that integrated agents
+    ``share`` = (lo, hi) (its records of layer 1 and the times are the whole network's,
+    the arms and weights of lo..hi-1 its own), for :func:`evaluate` of the whole run."""
+    versions()  # read once per process: not on the way once the last share is in
+    win = _window_mask(own)
+    chi = _leader_states(scn.leader, own.t)
+    truth = _orbit_truth(scn, own, chi, win)
+    models, H_hat = {}, {}
+    for i in range(*share):
+        model = _saved_model(scn, own, mode, win, i)
+        if model is not None:
+            models[i] = model
+            H_hat[i] = model.predict(truth["q"], truth["dq"])
+    return HeadStart(mode, own.t.copy(), tuple(own.window), chi, truth, models, H_hat)
+
+
+@one_blas_thread
+def evaluate(scn: Scenario, res: SimulationResult, mode: str,
+             head_start: HeadStart | None = None) -> Evaluation:
     """True H, tracking and learning figures for a finished (or partial) run (with one BLAS
-    thread: :data:`cdl_el.blas.one_blas_thread`)."""
+    thread: :data:`cdl_el.blas.one_blas_thread`). ``head_start``: what
+    :func:`evaluate_ahead` computed of it already, used where it :meth:`~HeadStart.fits`
+    the run."""
     cfg = scn.config
     leader, plant = scn.leader, scn.plant
-    chi = _leader_states(leader, res.t)
+    ahead = head_start if head_start is not None and head_start.fits(res, mode) else None
+    chi = ahead.chi if ahead is not None else _leader_states(leader, res.t)
     q_ref, dq_ref, ddq_ref = leader.reference(chi)
     H_true = _true_H_over_timeline(scn, res)
     traj = {
@@ -442,46 +548,26 @@ def evaluate(scn: Scenario, res: SimulationResult, mode: str) -> Evaluation:
     period = leader.slowest_period
     tail_len = 2 * period if np.isfinite(period) else cfg["simulation"]["duration"] / 3.0
     tail = res.t >= (res.t[-1] - tail_len - 1e-9) if len(res.t) else after
-    win = (res.t >= res.window[0] - 1e-9) & (res.t <= res.window[1] + 1e-9)
+    win = _window_mask(res)
 
-    models: list[learned.LearnedModel] = []
     # PD has nothing learned; a frozen (reused) run re-saves the weights it ran with.
-    W_used = {"adaptive": res.W_bar, "frozen": res.W_final, "pd": None}[mode]
-    centers = res.extra.get("centers")
     method = cfg["learning"]["consolidation"] if mode == "adaptive" else "frozen"
-    if W_used is not None:
-        for i, robot in enumerate(scn.robots):
-            model = learned.from_network(
-                scn.network, W_used[i], centers[i] if centers is not None else None,
-                robot=robot.name, urdf=str(robot.source), agent=i + 1,
-                window=res.window if mode == "adaptive" else (0.0, 0.0))
-            if mode == "adaptive" and res.W_bar is not None:
-                # The learner's own signals over the window (consolidation.py).
-                model.weights = consolidate(method, model.weights, pack_z(
-                    res.q[win, i], res.dq[win, i]), res.tau[win, i], model.centers, model.eta)
-            model.meta["consolidation"] = method
-            models.append(model)
+    models: list[learned.LearnedModel] = []
+    if {"adaptive": res.W_bar, "frozen": res.W_final, "pd": None}[mode] is not None:
+        for i in range(scn.N):
+            model = ahead.models.get(i) if ahead is not None else None
+            models.append(model if model is not None else _saved_model(scn, res, mode, win, i))
 
     # The learned model on the leader's orbit, against Pinocchio's RNEA there.
     orbit: dict[str, NDArray] = {}
     if models:
-        t_orbit = res.t[win] if win.any() else res.t
-        chi_o = chi[win] if win.any() else chi
-        qo, dqo, ddqo = leader.reference(chi_o)
-        # The saved model against the plant as it was at the end of its learning window.
-        scn.world_at(float(t_orbit[-1]) if len(t_orbit) else 0.0)
-        H_rnea = plant.inverse_dynamics_all(qo, dqo, ddqo)
-        H_air = None
-        if _has_environment_term(scn):
-            # The same arms in air: what the learner would have learned had it modelled
-            # the arm and not its world.
-            H_air = np.stack([plant.inverse_dynamics(i, qo, dqo, ddqo, environment=False)
-                              for i in range(scn.N)], 1)
-        scn.world_at(float(res.t[-1]) if len(res.t) else 0.0)
-        H_hat = np.stack([m.predict(qo, dqo) for m in models], 1)
-        orbit = {"t": t_orbit, "H_rnea": H_rnea, "H_hat": H_hat}
-        if H_air is not None:
-            orbit["H_air"] = H_air
+        truth = ahead.truth if ahead is not None else _orbit_truth(scn, res, chi, win)
+        H_hat = np.stack([ahead.H_hat[i] if ahead is not None and i in ahead.H_hat
+                          else m.predict(truth["q"], truth["dq"])
+                          for i, m in enumerate(models)], 1)
+        orbit = {"t": truth["t"], "H_rnea": truth["H_rnea"], "H_hat": H_hat}
+        if "H_air" in truth:
+            orbit["H_air"] = truth["H_air"]
 
     agents = []
     for i in range(scn.N):

@@ -51,34 +51,37 @@ def test_coordination_stops_every_process_at_the_record_the_furthest_reaches_nex
 
 def test_simulation_time_leaves_out_the_work_done_while_waiting():
     """``idle`` (the caller's next work, while the other processes finish their arms) runs
-    once, with the caller's own result, and its time is not the simulation's: a 2 s sleep
-    there leaves the reported wall time well below the elapsed time."""
+    once, with the caller's own result and share (the first, a smallest), and its time is
+    not the simulation's: a 2 s sleep there leaves the reported wall time well below the
+    elapsed time."""
     import time
 
     scn = paper_scenario(1.0)
     seen = []
 
-    def idle(own: SimulationResult) -> None:
-        seen.append(len(own.t))
+    def idle(own: SimulationResult, share: tuple[int, int]) -> None:
+        seen.append((len(own.t), share))
         time.sleep(2.0)
 
     started = time.perf_counter()
     res = _run(scn, 2, idle=idle)
     elapsed = time.perf_counter() - started
-    assert res.extra["processes"] == 2 and seen == [len(res.t)]
+    assert res.extra["processes"] == 2 and seen == [(len(res.t), (0, 2))]
     assert 0.0 < res.wall_time < elapsed - 1.5
 
 
 def test_split_sizes_and_the_environment_override(monkeypatch):
-    """Shares are contiguous, cover every agent once and differ in size by at most one;
+    """Shares are contiguous, cover every agent once, differ in size by at most one and
+    grow (the caller's share, the first, is a smallest: it finishes first);
     CDL_EL_PROCESSES (a study worker's) overrides the CPU count."""
-    for N in (1, 2, 5, 7, 1000):
+    for N in (1, 2, 3, 5, 7, 11, 1000):
         for parts in (1, 2, 3, 8):
             got = shares.split(N, parts)
             assert got[0][0] == 0 and got[-1][1] == N
             assert all(a[1] == b[0] for a, b in itertools.pairwise(got))
             sizes = [hi - lo for lo, hi in got]
             assert len(got) == min(N, parts) and max(sizes) - min(sizes) <= 1
+            assert sizes == sorted(sizes)  # the caller's (the first) finishes first
     monkeypatch.setenv("CDL_EL_PROCESSES", "1")
     assert shares.available_processes() == 1
     monkeypatch.delenv("CDL_EL_PROCESSES")

@@ -159,7 +159,7 @@ class ClosedLoop:
         noise: SensorNoise | None = None,
         channel: Channel | None = None,
         processes: int = 1,
-        idle: Callable[[SimulationResult], None] | None = None,
+        idle: Callable[[SimulationResult, tuple[int, int]], None] | None = None,
     ) -> SimulationResult:
         """Integrate for ``duration`` seconds; see :class:`SimulationResult`.
 
@@ -193,9 +193,10 @@ class ClosedLoop:
                 ``monitor``, which needs every arm at every record.
             idle: With several processes, called once the caller's process has integrated
                 its share, while the others finish theirs (e.g. imports the next step
-                needs), with the caller's own result: its records of layer 1 (``t``,
-                ``chi_error``, ``A_error``) are already the whole network's, those of the
-                arms its share's only.
+                needs), with the caller's own result and its share (lo, hi) of the
+                agents: its records of layer 1 (``t``, ``chi_error``, ``A_error``) are
+                already the whole network's, those of the arms and the weights (``W_bar``)
+                of agents lo..hi-1 only.
         """
         arguments = {"duration": duration, "dt": dt, "record_every": record_every, "window": window,
                "divergence_bound": divergence_bound, "progress": progress,

@@ -80,9 +80,13 @@ def leave_stop_signals_to_parent(previous: set) -> None:  # pragma: no cover - i
 
 
 def split(N: int, parts: int) -> list[tuple[int, int]]:
-    """N agents in ``parts`` contiguous shares whose sizes differ by at most one."""
+    """N agents in ``parts`` contiguous shares whose sizes differ by at most one, the
+    smaller ones first (the first is the caller's, :func:`run_in_shares`)."""
     parts = max(1, min(parts, N))
-    bounds = [round(k * N / parts) for k in range(parts + 1)]
+    size, larger = divmod(N, parts)
+    bounds = [0]
+    for k in range(parts):
+        bounds.append(bounds[-1] + size + (k >= parts - larger))
     return [(bounds[k], bounds[k + 1]) for k in range(parts)]
 
 
@@ -171,11 +175,12 @@ class _Coordination:
 
 
 def run_in_shares(loop: ClosedLoop, arguments: dict[str, Any], processes: int,
-                  idle: Callable[[SimulationResult], None] | None = None) -> SimulationResult:
+                  idle: Callable[[SimulationResult, tuple[int, int]], None] | None = None
+                  ) -> SimulationResult:
     """:meth:`ClosedLoop.run` (``arguments``: its arguments up to ``channel``, by name)
     with the agents split over ``processes`` processes; ``idle`` runs in this process once
-    its own share is done, with this process's result (a stop asked after that lets the
-    others finish)."""
+    its own share is done, with this process's result and its share (a stop asked after
+    that lets the others finish)."""
     # The parent takes the first share, a smallest one: it finishes first and spends the
     # wait on ``idle`` (a stop asked after that lets the others finish, a fraction of a
     # second for shares that differ by one agent).
@@ -217,7 +222,7 @@ def run_in_shares(loop: ClosedLoop, arguments: dict[str, Any], processes: int,
             page.stop(page.DIVERGED, 0, len(own.t) + 1)
         parts = [(shares[0], _share_of(own, shares[0]))]
         if idle is not None and own.status == "completed":
-            idle(own)
+            idle(own, shares[0])
         while children:
             pid, read, share = children[0]
             with os.fdopen(read, "rb") as pipe:

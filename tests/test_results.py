@@ -1,0 +1,120 @@
+"""The evaluation's head start (the parts one process's own share fixes, computed while the
+other processes finish their arms) changes no number of the evaluation, and is set aside
+when the run's records are not those it was computed from."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from conftest import paper_scenario
+
+from cdl_el.results import HeadStart, evaluate, evaluate_ahead
+
+#: Metrics that time the run, not compute it.
+TIMED = {"wall_time_s", "us_per_step", "compile_time_s"}
+
+
+def _run_with_head_start(scn, mode: str = "adaptive", W0=None):
+    sim = scn.config["simulation"]
+    ahead: list[HeadStart] = []
+    loop = scn.closed_loop(W0=W0, adapt=(mode == "adaptive"))
+    best = mode == "adaptive" and scn.config["learning"]["consolidation"] == "best"
+    res = loop.run(sim["duration"], sim["dt"], scn.record_every, scn.window,
+                   sim["divergence_bound"], timeline=scn.timeline(None),
+                   leakage_off_at=scn.window[0] if best else None, processes=2,
+                   idle=lambda own, share: ahead.append(evaluate_ahead(scn, own, share, mode)))
+    assert res.extra["processes"] == 2 and len(ahead) == 1
+    return res, ahead[0]
+
+
+def _assert_same_evaluation(a, b) -> None:
+    assert set(a.trajectory) == set(b.trajectory)
+    for key, value in a.trajectory.items():
+        np.testing.assert_array_equal(value, b.trajectory[key], err_msg=key)
+    assert {k: v for k, v in a.metrics.items() if k not in TIMED} == \
+        {k: v for k, v in b.metrics.items() if k not in TIMED}
+    assert set(a.orbit) == set(b.orbit)
+    for key, value in a.orbit.items():
+        np.testing.assert_array_equal(value, b.orbit[key], err_msg=key)
+    assert len(a.models) == len(b.models) > 0
+    for m, n in zip(a.models, b.models, strict=True):
+        np.testing.assert_array_equal(m.weights, n.weights)
+        np.testing.assert_array_equal(m.centers, n.centers)
+        assert m.meta == n.meta and m.window == n.window and m.agent == n.agent
+
+
+@pytest.mark.parametrize("case", ["mean", "best", "payload"])
+def test_evaluation_with_the_head_start_is_the_evaluation_without(case):
+    """Paper arms split over two processes (agents 1-2 in the caller's): the evaluation
+    that takes the head start (the leader's states, the orbit's inverse dynamics and the
+    own agents' saved models and predictions) is the one computed from the whole run
+    alone, bit for bit: records, metrics, orbit and models; with the "best" consolidation
+    (its ridge fit over the window's own records), and with a payload event (the orbit's
+    plant as at the window's end). The head start is used: its models are the
+    evaluation's."""
+    sections = {"learning": {"consolidation": "best"}} if case == "best" else {}
+    if case == "payload":
+        sections = {"events": [{"t": 2.0, "kind": "payload", "agent": 1, "mass": 0.5}]}
+    scn = paper_scenario(6.0, **sections)
+    res, ahead = _run_with_head_start(scn)
+    assert ahead.fits(res, "adaptive") and set(ahead.models) == {0, 1}
+    fast = evaluate(scn, res, "adaptive", ahead)
+    assert fast.models[0] is ahead.models[0] and fast.models[1] is ahead.models[1]
+    _assert_same_evaluation(fast, evaluate(scn, res, "adaptive"))
+
+
+def test_frozen_weights_head_start_and_pd_have_none():
+    """A reused (frozen) run's head start carries its weights as they ran, and changes
+    nothing; a PD run has no model to start on, and evaluates the same."""
+    scn = paper_scenario(4.0)
+    rng = np.random.default_rng(1)
+    W0 = [rng.normal(scale=0.1, size=(scn.network.num_neurons, scn.n)) for _ in range(scn.N)]
+    res, ahead = _run_with_head_start(scn, "frozen", W0)
+    np.testing.assert_array_equal(ahead.models[1].weights, W0[1])
+    _assert_same_evaluation(evaluate(scn, res, "frozen", ahead), evaluate(scn, res, "frozen"))
+    res, ahead = _run_with_head_start(scn, "pd")
+    assert ahead.models == {}
+    fast = evaluate(scn, res, "pd", ahead)
+    assert fast.models == [] and fast.orbit == {}
+
+
+def test_a_head_start_of_other_records_is_set_aside():
+    """A head start whose records are not the run's (another process stopped the run
+    earlier, or it was made for another mode) does not fit, and evaluate computes
+    everything itself: a head start made wrong on purpose changes nothing then."""
+    scn = paper_scenario(6.0)
+    res, ahead = _run_with_head_start(scn)
+    wrong = HeadStart(ahead.mode, ahead.t, ahead.window, ahead.chi * 0.0, ahead.truth,
+                      {}, {0: ahead.H_hat[0] * 0.0})
+    assert not wrong.fits(res, "frozen")
+    reference = evaluate(scn, res, "adaptive")
+    # The same records, but cut: as after a stop another process asked.
+    short = HeadStart(wrong.mode, wrong.t[:-1], wrong.window, wrong.chi[:-1], wrong.truth,
+                      {}, wrong.H_hat)
+    assert not short.fits(res, "adaptive")
+    _assert_same_evaluation(evaluate(scn, res, "adaptive", short), reference)
+    # Not set aside where it fits: the wrong numbers show (the test would catch a head
+    # start that was silently ignored, or one that computed the wrong agents).
+    assert wrong.fits(res, "adaptive")
+    used = evaluate(scn, res, "adaptive", wrong)
+    assert np.all(used.orbit["H_hat"][:, 0] == 0.0)
+    assert not np.array_equal(used.trajectory["q_leader"], reference.trajectory["q_leader"])
+
+
+def test_a_run_in_two_processes_evaluates_from_its_head_start(monkeypatch, tmp_path):
+    """``api.execute`` (the CLI's and ``api.run``'s job) with the arms in two processes
+    computes the head start while the other process finishes, and the evaluation takes it
+    (it fits the run's records)."""
+    from cdl_el import api, results
+
+    seen = []
+    original = results.evaluate
+
+    def spy(scn, res, mode, head_start=None):
+        seen.append(head_start is not None and head_start.fits(res, mode))
+        return original(scn, res, mode, head_start)
+
+    monkeypatch.setattr(results, "evaluate", spy)
+    monkeypatch.setenv("CDL_EL_PROCESSES", "2")
+    _, ev = api.execute(api.RunOptions(duration=3.0, figures=False, out=tmp_path / "run"))
+    assert seen == [True] and ev.metrics["processes"] == 2
