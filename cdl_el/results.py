@@ -433,16 +433,24 @@ def _window_mask(res: SimulationResult) -> NDArray:
     return (res.t >= res.window[0] - 1e-9) & (res.t <= res.window[1] + 1e-9)
 
 
+def _weights_to_save(res: SimulationResult, mode: str) -> NDArray | None:
+    """(N, P, n): the weights a run's models are made of, or None if it has none to save."""
+    return {"adaptive": res.W_bar, "frozen": res.W_final, "pd": None}[mode]
+
+
 def _saved_model(scn: Scenario, res: SimulationResult, mode: str, win: NDArray,
                  i: int) -> learned.LearnedModel | None:
     """Agent ``i``'s learned model as saved: its consolidated weights over the window
-    (adaptive), the weights it ran with (frozen), or None (PD learns nothing)."""
-    W_used = {"adaptive": res.W_bar, "frozen": res.W_final, "pd": None}[mode]
+    (adaptive), the weights it ran with (frozen), or None (PD learns nothing; an adaptive
+    run stopped before its learning window has no average)."""
+    W_used = _weights_to_save(res, mode)
     if W_used is None:
         return None
     centers = res.extra.get("centers")
     method = scn.config["learning"]["consolidation"] if mode == "adaptive" else "frozen"
     robot = scn.robots[i]
+    # A copy: the saved model must not alias the result's arrays (a split run's parts are
+    # assembled into them, shares.py).
     model = learned.from_network(
         scn.network, W_used[i].copy(), centers[i] if centers is not None else None,
         robot=robot.name, urdf=str(robot.source), agent=i + 1,
@@ -467,14 +475,17 @@ def _orbit_truth(scn: Scenario, res: SimulationResult, chi: NDArray, win: NDArra
     qo, dqo, ddqo = leader.reference(chi_o)
     # The saved model against the plant as it was at the end of its learning window.
     scn.world_at(float(t_orbit[-1]) if len(t_orbit) else 0.0)
-    truth = {"t": t_orbit, "q": qo, "dq": dqo,
-             "H_rnea": plant.inverse_dynamics_all(qo, dqo, ddqo)}
-    if _has_environment_term(scn):
-        # The same arms in air: what the learner would have learned had it modelled the
-        # arm and not its world.
-        truth["H_air"] = np.stack([plant.inverse_dynamics(i, qo, dqo, ddqo, environment=False)
-                                   for i in range(scn.N)], 1)
-    scn.world_at(float(res.t[-1]) if len(res.t) else 0.0)
+    try:
+        truth = {"t": t_orbit, "q": qo, "dq": dqo,
+                 "H_rnea": plant.inverse_dynamics_all(qo, dqo, ddqo)}
+        if _has_environment_term(scn):
+            # The same arms in air: what the learner would have learned had it modelled
+            # the arm and not its world.
+            truth["H_air"] = np.stack([plant.inverse_dynamics(i, qo, dqo, ddqo,
+                                                              environment=False)
+                                       for i in range(scn.N)], 1)
+    finally:
+        scn.world_at(float(res.t[-1]) if len(res.t) else 0.0)
     return truth
 
 
@@ -491,14 +502,15 @@ class HeadStart:
     t: NDArray
     window: tuple[float, float]
     chi: NDArray
+    #: The orbit's truth (:func:`_orbit_truth`); empty when the run saves no model.
     truth: dict[str, NDArray]
     #: Per own agent (0-based): its saved model and that model's H on the orbit.
     models: dict[int, learned.LearnedModel]
     H_hat: dict[int, NDArray]
 
     def fits(self, res: SimulationResult, mode: str) -> bool:
-        """Whether this was computed for the run ``res`` ends as (the same records: a stop
-        or a divergence in another process cuts them) and the same mode."""
+        """Whether this was computed for the records the run ``res`` ended with (a stop or
+        a divergence in another process cuts them), its learning window and ``mode``."""
         return (mode == self.mode and tuple(res.window) == self.window
                 and len(res.t) == len(self.t) and np.array_equal(res.t, self.t))
 
@@ -512,8 +524,10 @@ def evaluate_ahead(scn: Scenario, own: SimulationResult, share: tuple[int, int],
     versions()  # read once per process: not on the way once the last share is in
     win = _window_mask(own)
     chi = _leader_states(scn.leader, own.t)
-    truth = _orbit_truth(scn, own, chi, win)
     models, H_hat = {}, {}
+    if _weights_to_save(own, mode) is None:  # nothing learned to set against the orbit
+        return HeadStart(mode, own.t.copy(), tuple(own.window), chi, {}, models, H_hat)
+    truth = _orbit_truth(scn, own, chi, win)
     for i in range(*share):
         model = _saved_model(scn, own, mode, win, i)
         if model is not None:
@@ -553,7 +567,7 @@ def evaluate(scn: Scenario, res: SimulationResult, mode: str,
     # PD has nothing learned; a frozen (reused) run re-saves the weights it ran with.
     method = cfg["learning"]["consolidation"] if mode == "adaptive" else "frozen"
     models: list[learned.LearnedModel] = []
-    if {"adaptive": res.W_bar, "frozen": res.W_final, "pd": None}[mode] is not None:
+    if _weights_to_save(res, mode) is not None:
         for i in range(scn.N):
             model = ahead.models.get(i) if ahead is not None else None
             models.append(model if model is not None else _saved_model(scn, res, mode, win, i))
@@ -561,7 +575,8 @@ def evaluate(scn: Scenario, res: SimulationResult, mode: str,
     # The learned model on the leader's orbit, against Pinocchio's RNEA there.
     orbit: dict[str, NDArray] = {}
     if models:
-        truth = ahead.truth if ahead is not None else _orbit_truth(scn, res, chi, win)
+        truth = ahead.truth if ahead is not None and ahead.truth else _orbit_truth(
+            scn, res, chi, win)
         H_hat = np.stack([ahead.H_hat[i] if ahead is not None and i in ahead.H_hat
                           else m.predict(truth["q"], truth["dq"])
                           for i, m in enumerate(models)], 1)

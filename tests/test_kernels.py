@@ -54,8 +54,10 @@ def test_stage_entry_bypasses_the_dispatcher_only_for_arrays_of_the_signature():
     assert entry is not kn.stage_kernel
     unaligned = np.zeros(8 * 6 + 1, dtype=np.uint8)[1:].view(np.float64)
     assert not unaligned.flags.aligned
+    readonly = np.zeros(6)
+    readonly.flags.writeable = False
     for bad_acc in (np.zeros(12)[::2], np.zeros(6, dtype=np.int64), np.zeros((2, 3)),
-                    np.zeros(6, dtype=np.float32), unaligned, [0.0] * 6):
+                    np.zeros(6, dtype=np.float32), unaligned, readonly, [0.0] * 6):
         assert kn.stage_entry(fw, iw, bad_acc) is kn.stage_kernel
     assert kn.stage_entry(np.zeros(64, dtype=np.int64), iw, acc) is kn.stage_kernel
     assert kn.stage_entry(fw, np.zeros(64), acc) is kn.stage_kernel

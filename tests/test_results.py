@@ -27,7 +27,7 @@ def _run_with_head_start(scn, mode: str = "adaptive", W0=None):
     return res, ahead[0]
 
 
-def _assert_same_evaluation(a, b) -> None:
+def _assert_same_evaluation(a, b, models: bool = True) -> None:
     assert set(a.trajectory) == set(b.trajectory)
     for key, value in a.trajectory.items():
         np.testing.assert_array_equal(value, b.trajectory[key], err_msg=key)
@@ -36,31 +36,50 @@ def _assert_same_evaluation(a, b) -> None:
     assert set(a.orbit) == set(b.orbit)
     for key, value in a.orbit.items():
         np.testing.assert_array_equal(value, b.orbit[key], err_msg=key)
-    assert len(a.models) == len(b.models) > 0
+    assert len(a.models) == len(b.models) and (len(a.models) > 0) == models
     for m, n in zip(a.models, b.models, strict=True):
         np.testing.assert_array_equal(m.weights, n.weights)
         np.testing.assert_array_equal(m.centers, n.centers)
         assert m.meta == n.meta and m.window == n.window and m.agent == n.agent
 
 
-@pytest.mark.parametrize("case", ["mean", "best", "payload"])
+@pytest.mark.parametrize("case", ["mean", "best", "payload", "water"])
 def test_evaluation_with_the_head_start_is_the_evaluation_without(case):
     """Paper arms split over two processes (agents 1-2 in the caller's): the evaluation
     that takes the head start (the leader's states, the orbit's inverse dynamics and the
     own agents' saved models and predictions) is the one computed from the whole run
     alone, bit for bit: records, metrics, orbit and models; with the "best" consolidation
-    (its ridge fit over the window's own records), and with a payload event (the orbit's
-    plant as at the window's end). The head start is used: its models are the
-    evaluation's."""
+    (its ridge fit over the window's own records), with a payload event inside the window
+    (the orbit's plant as at the window's end), and under water with joint friction (the
+    orbit's air dynamics too). The head start is used: its models are the evaluation's."""
     sections = {"learning": {"consolidation": "best"}} if case == "best" else {}
     if case == "payload":
-        sections = {"events": [{"t": 2.0, "kind": "payload", "agent": 1, "mass": 0.5}]}
+        sections = {"events": [{"t": 5.0, "kind": "payload", "agent": 1, "mass": 0.5}]}
+    if case == "water":
+        sections = {"environment": {"preset": "underwater", "joint_friction": True}}
     scn = paper_scenario(6.0, **sections)
     res, ahead = _run_with_head_start(scn)
     assert ahead.fits(res, "adaptive") and set(ahead.models) == {0, 1}
+    assert ("H_air" in ahead.truth) == (case == "water")
     fast = evaluate(scn, res, "adaptive", ahead)
     assert fast.models[0] is ahead.models[0] and fast.models[1] is ahead.models[1]
     _assert_same_evaluation(fast, evaluate(scn, res, "adaptive"))
+
+
+def test_a_trajectory_networks_head_start_is_its_evaluation():
+    """Three UR5 arms (trajectory network: each agent's own allocated centres, the "best"
+    consolidation), the caller's process integrating agent 1: the evaluation with the head
+    start is the one without, bit for bit."""
+    from cdl_el import api
+
+    scn = api.prepare(api.RunOptions(robot="ur5", agents=3, duration=2.0, figures=False,
+                                     overrides=(("learning.window", [1.0, 2.0]),)))
+    assert scn.network.kind == "trajectory"
+    res, ahead = _run_with_head_start(scn)
+    assert set(ahead.models) == {0} and ahead.fits(res, "adaptive")
+    assert len(ahead.models[0].centers) == res.extra["active"][0] > 10
+    _assert_same_evaluation(evaluate(scn, res, "adaptive", ahead),
+                            evaluate(scn, res, "adaptive"))
 
 
 def test_frozen_weights_head_start_and_pd_have_none():
@@ -73,9 +92,10 @@ def test_frozen_weights_head_start_and_pd_have_none():
     np.testing.assert_array_equal(ahead.models[1].weights, W0[1])
     _assert_same_evaluation(evaluate(scn, res, "frozen", ahead), evaluate(scn, res, "frozen"))
     res, ahead = _run_with_head_start(scn, "pd")
-    assert ahead.models == {}
+    assert ahead.models == {} and ahead.truth == {}  # nothing to set against the orbit
     fast = evaluate(scn, res, "pd", ahead)
     assert fast.models == [] and fast.orbit == {}
+    _assert_same_evaluation(fast, evaluate(scn, res, "pd"), models=False)
 
 
 def test_a_head_start_of_other_records_is_set_aside():
@@ -88,11 +108,17 @@ def test_a_head_start_of_other_records_is_set_aside():
                       {}, {0: ahead.H_hat[0] * 0.0})
     assert not wrong.fits(res, "frozen")
     reference = evaluate(scn, res, "adaptive")
-    # The same records, but cut: as after a stop another process asked.
+    # The same records, but cut: as after a stop another process asked; times shifted by
+    # one record with the same count; another learning window.
     short = HeadStart(wrong.mode, wrong.t[:-1], wrong.window, wrong.chi[:-1], wrong.truth,
                       {}, wrong.H_hat)
-    assert not short.fits(res, "adaptive")
-    _assert_same_evaluation(evaluate(scn, res, "adaptive", short), reference)
+    shifted = HeadStart(wrong.mode, wrong.t + (wrong.t[1] - wrong.t[0]), wrong.window,
+                        wrong.chi, wrong.truth, {}, wrong.H_hat)
+    other_window = HeadStart(wrong.mode, wrong.t, (wrong.window[0] + 1.0, wrong.window[1]),
+                             wrong.chi, wrong.truth, {}, wrong.H_hat)
+    for misfit in (short, shifted, other_window):
+        assert not misfit.fits(res, "adaptive")
+        _assert_same_evaluation(evaluate(scn, res, "adaptive", misfit), reference)
     # Not set aside where it fits: the wrong numbers show (the test would catch a head
     # start that was silently ignored, or one that computed the wrong agents).
     assert wrong.fits(res, "adaptive")

@@ -12,6 +12,7 @@ step, instead of four stored stage derivatives.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -580,12 +581,12 @@ def compile_stage_kernel() -> float:
 
 def _fits_stage_signature(array: object, dtype: type) -> bool:
     """Whether ``array`` is what STAGE_SIGNATURE's arrays say: a 1-D, C-contiguous,
-    aligned ndarray of ``dtype``."""
+    aligned, writeable ndarray of ``dtype`` (numba types a read-only array apart)."""
     return (isinstance(array, np.ndarray) and array.dtype == dtype and array.ndim == 1
-            and array.flags.c_contiguous and array.flags.aligned)
+            and array.flags.c_contiguous and array.flags.aligned and array.flags.writeable)
 
 
-def stage_entry(fw: NDArray, iw: NDArray, acc: NDArray):
+def stage_entry(fw: NDArray, iw: NDArray, acc: NDArray) -> Callable[..., int]:
     """:func:`stage_kernel` for the hot loop: its compiled entry point for
     :data:`STAGE_SIGNATURE` (compiled or loaded if need be), called without numba's
     dispatcher, which resolves the five arguments' types anew at every call (about 0.25 us a
