@@ -570,12 +570,11 @@ STAGE_SIGNATURE = (types.float64[::1], types.int64[::1], types.float64[::1], typ
 def compile_stage_kernel() -> float:
     """Make :func:`stage_kernel` ready for :data:`STAGE_SIGNATURE`: loaded from numba's cache
     (tens of milliseconds) or, after an edit or on a new machine, compiled (about ten
-    seconds). Returns the time it took [s]."""
+    seconds); at once if it is ready. Returns the time it took [s]."""
     import time
 
     started = time.perf_counter()
-    if STAGE_SIGNATURE not in {tuple(sig) for sig in stage_kernel.signatures}:
-        stage_kernel.compile(STAGE_SIGNATURE)
+    stage_kernel.compile(STAGE_SIGNATURE)  # (numba's compile returns if it is ready)
     return time.perf_counter() - started
 
 
@@ -597,11 +596,11 @@ def stage_entry(fw: NDArray, iw: NDArray, acc: NDArray) -> Callable[..., int]:
     strides ignored): the caller passes the workspace buffers ``fw`` and ``iw`` it was
     given, and q'' of the same kind as ``acc``, the plant's fresh vectors.
     """
-    compile_stage_kernel()
+    entry = stage_kernel.compile(STAGE_SIGNATURE)  # its entry point, compiled or loaded once
     if not (_fits_stage_signature(fw, np.float64) and _fits_stage_signature(iw, np.int64)
             and _fits_stage_signature(acc, np.float64)):
         return stage_kernel
-    return stage_kernel.get_overload(STAGE_SIGNATURE)
+    return entry
 
 
 @njit(cache=True)

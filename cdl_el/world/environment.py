@@ -331,11 +331,9 @@ class EnvironmentForces:
         args = (self.kinds, self.parents, self.table, self.params, limit, *views)
         # The compiled entry point for these arguments' exact types, called without numba's
         # dispatcher, which would resolve the nine types again at every call (about 12 % of
-        # the call): every call passes these same arrays.
-        signature = tuple(numba.typeof(a) for a in args)
-        if signature not in {tuple(s) for s in applied_torque.signatures}:
-            applied_torque.compile(signature)
-        entry = applied_torque.get_overload(signature)
+        # the call): every call passes these same arrays. (numba's compile loads or
+        # compiles that signature once and returns its entry point.)
+        entry = applied_torque.compile(tuple(numba.typeof(a) for a in args))
 
         def apply() -> None:
             entry(*args)

@@ -172,6 +172,4 @@ SIGNATURES = {
 def compile_kernels() -> None:
     """Compile (or load from numba's cache) both sums for :data:`SIGNATURES`."""
     for name, sig in SIGNATURES.items():
-        fn = globals()[name]
-        if sig not in {tuple(s) for s in fn.signatures}:
-            fn.compile(sig)
+        globals()[name].compile(sig)  # (numba's compile returns if it is ready)
