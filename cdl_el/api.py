@@ -294,16 +294,22 @@ def execute(options: RunOptions, scenario: Scenario | None = None, *,
     channel = scn.channel()
     predrawn = head_start = None
 
-    def idle(own: SimulationResult, share: tuple[int, int]) -> None:
+    def idle(own: SimulationResult, share: tuple[int, int], waiting: Callable[[], bool]
+             ) -> None:
         """While the other processes finish their arms: what the evaluation needs of this
         process's own share, then the figures' imports and the figure of layer 1, whose
-        records this process has for every agent."""
+        records this process has for every agent. Each only if they are still at work:
+        once they are done, the evaluation and the figure processes (which draw the
+        figure of layer 1 on another core) should start instead (equal shares of a
+        thousand arms end together)."""
         nonlocal predrawn, head_start
+        if not waiting():
+            return
         try:
             head_start = evaluate_ahead(scn, own, share, mode)
         except Exception:  # evaluated with the rest instead (where a real failure shows)
             head_start = None
-        if not options.figures:
+        if not options.figures or not waiting():
             return
         _import_plotting()
         try:

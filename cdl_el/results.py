@@ -532,7 +532,8 @@ def evaluate_ahead(scn: Scenario, own: SimulationResult, share: tuple[int, int],
         model = _saved_model(scn, own, mode, win, i)
         if model is not None:
             models[i] = model
-            H_hat[i] = model.predict(truth["q"], truth["dq"])
+    H_hat = dict(zip(models, learned.predict_all(list(models.values()), truth["q"],
+                                                 truth["dq"]), strict=True))
     return HeadStart(mode, own.t.copy(), tuple(own.window), chi, truth, models, H_hat)
 
 
@@ -577,9 +578,13 @@ def evaluate(scn: Scenario, res: SimulationResult, mode: str,
     if models:
         truth = ahead.truth if ahead is not None and ahead.truth else _orbit_truth(
             scn, res, chi, win)
-        H_hat = np.stack([ahead.H_hat[i] if ahead is not None and i in ahead.H_hat
-                          else m.predict(truth["q"], truth["dq"])
-                          for i, m in enumerate(models)], 1)
+        ahead_H = ahead.H_hat if ahead is not None else {}
+        rest = [i for i in range(len(models)) if i not in ahead_H]
+        # One evaluation of the features for all agents of a lattice (learned.predict_all).
+        H_rest = dict(zip(rest, learned.predict_all([models[i] for i in rest], truth["q"],
+                                                    truth["dq"]), strict=True))
+        H_hat = np.stack([ahead_H[i] if i in ahead_H else H_rest[i]
+                          for i in range(len(models))], 1)
         orbit = {"t": truth["t"], "H_rnea": truth["H_rnea"], "H_hat": H_hat}
         if "H_air" in truth:
             orbit["H_air"] = truth["H_air"]

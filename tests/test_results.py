@@ -22,7 +22,8 @@ def _run_with_head_start(scn, mode: str = "adaptive", W0=None):
     res = loop.run(sim["duration"], sim["dt"], scn.record_every, scn.window,
                    sim["divergence_bound"], timeline=scn.timeline(None),
                    leakage_off_at=scn.window[0] if best else None, processes=2,
-                   idle=lambda own, share: ahead.append(evaluate_ahead(scn, own, share, mode)))
+                   idle=lambda own, share, waiting: ahead.append(
+                       evaluate_ahead(scn, own, share, mode)))
     assert res.extra["processes"] == 2 and len(ahead) == 1
     return res, ahead[0]
 
@@ -127,11 +128,15 @@ def test_a_head_start_of_other_records_is_set_aside():
     assert not np.array_equal(used.trajectory["q_leader"], reference.trajectory["q_leader"])
 
 
-def test_a_run_in_two_processes_evaluates_from_its_head_start(monkeypatch, tmp_path):
+@pytest.mark.parametrize("waiting", [True, False])
+def test_a_run_in_two_processes_evaluates_from_its_head_start(waiting, monkeypatch, tmp_path):
     """``api.execute`` (the CLI's and ``api.run``'s job) with the arms in two processes
-    computes the head start while the other process finishes, and the evaluation takes it
-    (it fits the run's records)."""
+    computes the head start while the other process is still integrating, and the
+    evaluation takes it (it fits the run's records); when the other is done already (equal
+    shares end together), none is computed, so that the evaluation and the figure
+    processes start at once. The metrics are the same either way."""
     from cdl_el import api, results
+    from cdl_el.simulation import shares
 
     seen = []
     original = results.evaluate
@@ -141,6 +146,11 @@ def test_a_run_in_two_processes_evaluates_from_its_head_start(monkeypatch, tmp_p
         return original(scn, res, mode, head_start)
 
     monkeypatch.setattr(results, "evaluate", spy)
+    monkeypatch.setattr(shares._Coordination, "others_behind", lambda self, me: waiting)
     monkeypatch.setenv("CDL_EL_PROCESSES", "2")
     _, ev = api.execute(api.RunOptions(duration=3.0, figures=False, out=tmp_path / "run"))
-    assert seen == [True] and ev.metrics["processes"] == 2
+    assert seen == [waiting] and ev.metrics["processes"] == 2
+    monkeypatch.setenv("CDL_EL_PROCESSES", "1")
+    _, alone = api.execute(api.RunOptions(duration=3.0, figures=False, out=tmp_path / "one"))
+    assert {k: v for k, v in ev.metrics.items() if k not in TIMED | {"processes"}} == \
+        {k: v for k, v in alone.metrics.items() if k not in TIMED | {"processes"}}

@@ -49,24 +49,41 @@ def test_coordination_stops_every_process_at_the_record_the_furthest_reaches_nex
     assert not any(page.record(0) for _ in range(3)) and page.record(0)  # at 4
 
 
+def test_others_behind_while_another_process_has_fewer_records():
+    """``others_behind(me)``, what the caller's ``idle`` polls as ``waiting()``: true while
+    another process has written fewer records than ``me``, false once every one has
+    written as many (or more)."""
+    page = shares._Coordination(3)
+    for me, count in ((0, 5), (1, 5), (2, 3)):
+        assert not any(page.record(me) for _ in range(count))
+    assert page.others_behind(0) and page.others_behind(1) and not page.others_behind(2)
+    assert not any(page.record(2) for _ in range(2))
+    assert not page.others_behind(0) and not page.others_behind(1)
+
+
 def test_simulation_time_leaves_out_the_work_done_while_waiting():
     """``idle`` (the caller's next work, while the other processes finish their arms) runs
     once, with the caller's own result and share (the first, a smallest), and its time is
     not the simulation's: a 2 s sleep there leaves the reported wall time well below the
-    elapsed time."""
+    elapsed time. Its ``waiting()`` turns false once the other process has written its
+    last record (polled there for at most 10 s)."""
     import time
 
     scn = paper_scenario(1.0)
     seen = []
 
-    def idle(own: SimulationResult, share: tuple[int, int]) -> None:
+    def idle(own: SimulationResult, share: tuple[int, int], waiting) -> None:
         seen.append((len(own.t), share))
         time.sleep(2.0)
+        deadline = time.monotonic() + 10.0
+        while waiting() and time.monotonic() < deadline:
+            time.sleep(0.01)
+        seen.append(waiting())
 
     started = time.perf_counter()
     res = _run(scn, 2, idle=idle)
     elapsed = time.perf_counter() - started
-    assert res.extra["processes"] == 2 and seen == [(len(res.t), (0, 2))]
+    assert res.extra["processes"] == 2 and seen == [(len(res.t), (0, 2)), False]
     assert 0.0 < res.wall_time < elapsed - 1.5
 
 

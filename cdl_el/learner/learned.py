@@ -19,6 +19,7 @@ Learner side: this module never imports the plant.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -60,11 +61,15 @@ class LearnedModel:
     def num_neurons(self) -> int:
         return self.weights.shape[0]
 
+    def features(self, q: ArrayLike, dq: ArrayLike) -> NDArray:
+        """S(Z), Z = (q, q'), for (T, n) or (n,) inputs: (T, P) (T = 1 for a single pose).
+        NumPy alone."""
+        return gaussian_features(np.atleast_2d(pack_z(q, dq)), self.centers, self.eta)
+
     def predict(self, q: ArrayLike, dq: ArrayLike) -> NDArray:
         """Hhat(q, dq) = Wbar^T S(Z), Z = (q, q'), for (T, n) or (n,) inputs: (T, n) [N m]
         (T = 1 for a single pose). NumPy alone."""
-        Z = np.atleast_2d(pack_z(q, dq))
-        return gaussian_features(Z, self.centers, self.eta) @ self.weights
+        return self.features(q, dq) @ self.weights
 
     def save(self, path: str | Path) -> None:
         write_npz(
@@ -75,6 +80,27 @@ class LearnedModel:
             network=np.array(self.network),
             **{k: np.asarray(v) for k, v in self.meta.items()}),
         )
+
+
+def predict_all(models: Sequence[LearnedModel], q: ArrayLike, dq: ArrayLike) -> list[NDArray]:
+    """Every model's :meth:`~LearnedModel.predict` at the same inputs (T, n), (T, n) [N m].
+
+    Models with equal centres and widths (a lattice's, the same for every agent) share one
+    evaluation of the features S(Z), the (T, P) exponentials that cost far more than the
+    product with each model's weights: the same numbers as each model's own predict, for
+    about the cost of one when a thousand agents are set against the same orbit.
+    """
+    out = []
+    # Only the last features are kept: a trajectory network's agents each have centres of
+    # their own, and all their (T, P) features at once could take gigabytes.
+    key, S = None, None
+    for model in models:
+        centers, eta = np.asarray(model.centers), np.asarray(model.eta)
+        this = (centers.shape, centers.tobytes(), eta.shape, eta.tobytes())
+        if this != key:
+            key, S = this, model.features(q, dq)
+        out.append(S @ model.weights)
+    return out
 
 
 def from_network(network: LatticeRBF | TrajectoryRBF, weights: NDArray,

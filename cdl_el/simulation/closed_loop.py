@@ -25,6 +25,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
@@ -39,6 +40,9 @@ from cdl_el.learner.gains import Gains
 from cdl_el.learner.rbf import LatticeRBF, TrajectoryRBF
 from cdl_el.world.environment import SensorNoise
 from cdl_el.world.plant import Plant
+
+if TYPE_CHECKING:
+    from cdl_el.simulation import shares
 
 
 @dataclass
@@ -159,7 +163,7 @@ class ClosedLoop:
         noise: SensorNoise | None = None,
         channel: Channel | None = None,
         processes: int = 1,
-        idle: Callable[[SimulationResult, tuple[int, int]], None] | None = None,
+        idle: shares.Idle | None = None,
     ) -> SimulationResult:
         """Integrate for ``duration`` seconds; see :class:`SimulationResult`.
 
@@ -196,7 +200,9 @@ class ClosedLoop:
                 needs), with the caller's own result and its share (lo, hi) of the
                 agents: its records of layer 1 (``t``, ``chi_error``, ``A_error``) are
                 already the whole network's, those of the arms and the weights (``W_bar``)
-                of agents lo..hi-1 only.
+                of agents lo..hi-1 only; and ``waiting()``, whether the others are still
+                integrating (work that can as well be done later, in parallel, should
+                not hold them up once they are done).
         """
         arguments = {"duration": duration, "dt": dt, "record_every": record_every, "window": window,
                "divergence_bound": divergence_bound, "progress": progress,

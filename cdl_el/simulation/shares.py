@@ -41,6 +41,10 @@ from cdl_el.learner import kernels as kn
 if TYPE_CHECKING:
     from cdl_el.simulation.closed_loop import ClosedLoop, SimulationResult
 
+    #: ``idle(own, share, waiting)``: the caller's result and share, and whether the other
+    #: processes are still integrating (polled between pieces of work).
+    Idle = Callable[[SimulationResult, tuple[int, int], Callable[[], bool]], None]
+
 def available_processes() -> int:
     """The processes a run may use: the CPUs this process may run on, or the
     ``CDL_EL_PROCESSES`` environment variable (a study's workers set it to 1: they already
@@ -162,6 +166,12 @@ class _Coordination:
             cells[0] = state = self.STOPPED
         return state != self.RUNNING and mine >= cells[1]
 
+    def others_behind(self, me: int) -> bool:
+        """Whether another process has written fewer records than process ``me`` (it is
+        still integrating, when ``me`` has finished)."""
+        cells, mine = self._cells, self._counts[me]
+        return any(cells[2 + k] < mine for k in range(self._processes) if k != me)
+
     def stop(self, why: int, me: int, at: int) -> None:
         """Process ``me`` cannot go on (it diverged at record ``at``'s step, or failed):
         the others stop at that record, or at their next one if they passed it."""
@@ -175,12 +185,12 @@ class _Coordination:
 
 
 def run_in_shares(loop: ClosedLoop, arguments: dict[str, Any], processes: int,
-                  idle: Callable[[SimulationResult, tuple[int, int]], None] | None = None
-                  ) -> SimulationResult:
+                  idle: Idle | None = None) -> SimulationResult:
     """:meth:`ClosedLoop.run` (``arguments``: its arguments up to ``channel``, by name)
     with the agents split over ``processes`` processes; ``idle`` runs in this process once
-    its own share is done, with this process's result and its share (a stop asked after
-    that lets the others finish)."""
+    its own share is done, with this process's result, its share and a ``waiting()``
+    that tells whether the others are still integrating (a stop asked after that lets
+    the others finish)."""
     # The parent takes the first share, a smallest one: it finishes first and spends the
     # wait on ``idle`` (a stop asked after that lets the others finish, a fraction of a
     # second for shares that differ by one agent).
@@ -222,7 +232,7 @@ def run_in_shares(loop: ClosedLoop, arguments: dict[str, Any], processes: int,
             page.stop(page.DIVERGED, 0, len(own.t) + 1)
         parts = [(shares[0], _share_of(own, shares[0]))]
         if idle is not None and own.status == "completed":
-            idle(own, shares[0])
+            idle(own, shares[0], lambda: page.others_behind(0))
         while children:
             pid, read, share = children[0]
             with os.fdopen(read, "rb") as pipe:
