@@ -34,7 +34,9 @@ IN_MEMORY_BYTES = 1 << 20
 def write_npz(path: str | Path | BinaryIO, arrays: Mapping[str, object],
               compress: bool = False) -> None:
     """Write ``arrays`` as a ``.npz`` readable by :func:`numpy.load` (no pickles), to a path
-    or a binary file object."""
+    or a seekable binary file object (the same bytes either way). A file of more than
+    :data:`IN_MEMORY_BYTES` that fails midway (an object array) is left partly written: the
+    run directory is built under a temporary name for that reason."""
     values = {name: np.asanyarray(value) for name, value in arrays.items()}
     if not hasattr(path, "write") and sum(v.nbytes for v in values.values()) <= IN_MEMORY_BYTES:
         buffer = io.BytesIO()

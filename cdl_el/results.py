@@ -191,19 +191,131 @@ def _has_environment_term(scn: Scenario) -> bool:
     return env.preset != "air" or env.joint_friction
 
 
-def _true_H_over_timeline(scn: Scenario, res: SimulationResult) -> NDArray:
-    """H_true (T, N, n) of every record with the plant as it was at that record: the
-    timeline is replayed epoch by epoch (the plant is left as at the last record)."""
+#: The true H's work, in records times the plant's merged models, from which half of it
+#: goes to a forked process (with two CPUs): a paper run has 30001 x 1, a run of 1000 arms
+#: for 20 s 2001 x 32; a short run is done before a process would have started.
+TRUE_H_SPLIT_WORK = 8192
+
+
+def _epochs(scn: Scenario, res: SimulationResult) -> list[tuple[float, NDArray]]:
+    """(start time, indices of its records) of each stretch of the timeline between the
+    events that change the world, the first always (possibly without records)."""
     starts = [0.0, *scn.event_times()]
-    H = np.empty_like(res.q)
+    out = []
     for k, t0 in enumerate(starts):
         t1 = starts[k + 1] if k + 1 < len(starts) else np.inf
-        sel = (res.t >= t0 - 1e-9) & (res.t < t1 - 1e-9)
-        if k == 0 or sel.any():
-            scn.world_at(t0)
-            H[sel] = scn.plant.true_H(res.q[sel], res.dq[sel], res.dqr[sel], res.ddqr[sel])
-    scn.world_at(float(res.t[-1]) if len(res.t) else 0.0)
+        rows = np.flatnonzero((res.t >= t0 - 1e-9) & (res.t < t1 - 1e-9))
+        if k == 0 or len(rows):
+            out.append((t0, rows))
+    return out
+
+
+def _true_H_rows(scn: Scenario, res: SimulationResult,
+                 epochs: list[tuple[float, NDArray]]) -> list[NDArray]:
+    """H_true of the records ``rows`` of each epoch, with the plant as it was then (the
+    world is left as at the last epoch's start)."""
+    out = []
+    for t0, rows in epochs:
+        scn.world_at(t0)
+        out.append(scn.plant.true_H(res.q[rows], res.dq[rows], res.dqr[rows],
+                                    res.ddqr[rows]))
+    return out
+
+
+def _true_H_over_timeline(scn: Scenario, res: SimulationResult) -> NDArray:
+    """H_true (T, N, n) of every record with the plant as it was at that record: the
+    timeline is replayed epoch by epoch (the plant is left as at the last record).
+
+    With two CPUs and at least :data:`TRUE_H_SPLIT_WORK` of work, a forked process computes
+    the second half of each epoch's records meanwhile, from a chunk boundary of
+    :meth:`~cdl_el.world.plant.Plant.true_H` on: every chunk is then computed as in one
+    call over all records, the same numbers bit for bit."""
+    from cdl_el.simulation.shares import available_processes
+    from cdl_el.world.plant import TRUE_H_CHUNK
+
+    epochs = _epochs(scn, res)
+    H = np.empty_like(res.q)
+    # Halves to the nearest chunk boundary (the caller has the rest of the evaluation too).
+    cuts = [round(len(rows) / 2 / TRUE_H_CHUNK) * TRUE_H_CHUNK for _, rows in epochs]
+    later = [(t0, rows[cut:]) for (t0, rows), cut in zip(epochs, cuts, strict=True)
+             if 0 < cut < len(rows)]
+    helper = None
+    if (later and available_processes() >= 2
+            and len(res.t) * len(scn.plant.groups) >= TRUE_H_SPLIT_WORK):
+        helper = _TrueHHelper.start(scn, res, later)
+    try:
+        here = epochs if helper is None else [
+            (t0, rows[:cut] if 0 < cut < len(rows) else rows)
+            for (t0, rows), cut in zip(epochs, cuts, strict=True)]
+        for (_, rows), part in zip(here, _true_H_rows(scn, res, here), strict=True):
+            H[rows] = part
+        if helper is not None:
+            parts = helper.result()
+            if parts is None:  # the process failed or could not write: computed here
+                parts = _true_H_rows(scn, res, later)
+            for (_, rows), part in zip(later, parts, strict=True):
+                H[rows] = part
+    finally:
+        if helper is not None:
+            helper.discard()
+        scn.world_at(float(res.t[-1]) if len(res.t) else 0.0)
     return H
+
+
+@dataclass
+class _TrueHHelper:
+    """A forked process computing :func:`_true_H_rows` of some epochs into a file of its
+    own; a figure process's kind (:func:`cdl_el.app.plots.in_child`: a hard exit kills it)."""
+
+    pid: int
+    folder: Path
+
+    @classmethod
+    def start(cls, scn: Scenario, res: SimulationResult,
+              epochs: list[tuple[float, NDArray]]) -> _TrueHHelper | None:
+        """The process started, or None if it cannot be (no folder, no fork)."""
+        import tempfile
+
+        from cdl_el.app.plots import in_child
+
+        try:
+            folder = Path(tempfile.mkdtemp(prefix="cdl-el-true-H-"))
+        except OSError:
+            return None
+        helper = cls(0, folder)
+
+        def work() -> None:
+            parts = _true_H_rows(scn, res, epochs)
+            write_npz(folder / "part.tmp", {f"epoch{k}": p for k, p in enumerate(parts)})
+            (folder / "part.tmp").rename(folder / "part.npz")  # complete, or absent
+
+        try:
+            in_child(work, started=lambda pid: setattr(helper, "pid", pid))
+        except OSError:  # no process (fork: EAGAIN, ENOMEM)
+            helper.discard()
+            return None
+        return helper
+
+    def result(self) -> list[NDArray] | None:
+        """Wait for the process: its H per epoch, or None if it failed."""
+        from cdl_el.app.plots import reap
+
+        status = reap(self.pid)
+        self.pid = 0
+        path = self.folder / "part.npz"
+        if status != 0 or not path.is_file():
+            return None
+        with np.load(path) as f:
+            return [f[f"epoch{k}"] for k in range(len(f.files))]
+
+    def discard(self) -> None:
+        """Kill and reap the process unless it was reaped, and remove its folder."""
+        if self.pid > 0:
+            from cdl_el.app.plots import kill
+
+            kill(self.pid)
+            self.pid = 0
+        shutil.rmtree(self.folder, ignore_errors=True)
 
 
 def figure_context(scn: Scenario) -> tuple[float, list[dict[str, Any]]]:

@@ -267,8 +267,12 @@ def test_record_figures_rendered_during_the_evaluation_are_the_same(tmp_path, mo
     folder is left behind."""
     from cdl_el import results
     from cdl_el.app.plots import RECORD_FIGURES, write_figures
+    from cdl_el.simulation import shares
 
     monkeypatch.setenv("CDL_EL_PROCESSES", "2")
+    # The other process still integrating when the caller's share is done (the caller's
+    # idle work waits for nothing otherwise): not left to which of two tests runs faster.
+    monkeypatch.setattr(shares._Coordination, "others_behind", lambda self, me: True)
     predrawn = []  # the layer 1 figure, drawn while the other process finished its arms
     original = results.predraw_record_figures
 

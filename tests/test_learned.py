@@ -54,3 +54,17 @@ def test_predict_all_evaluates_shared_features_once(monkeypatch):
     q, dq = rng.uniform(-1, 1, size=(50, 2)), rng.uniform(-1, 1, size=(50, 2))
     learned.predict_all(models, q, dq)
     assert calls == [1, 6, 7, 4, 5]
+
+
+def test_predict_all_reads_centres_as_floats():
+    """Integer centres and float centres with the same bytes are other values: each model
+    gets its own features (as its own predict computes them), not the other's."""
+    ints = np.arange(8, dtype=np.int64).reshape(4, 2)
+    floats = ints.view(np.float64)  # the same bytes, read as (tiny) floats
+    models = [learned.LearnedModel(centers=c, eta=np.ones(2), weights=np.ones((4, 1)))
+              for c in (ints, floats)]
+    q, dq = np.array([[0.5]]), np.array([[0.5]])
+    got = learned.predict_all(models, q, dq)
+    for model, H in zip(models, got, strict=True):
+        np.testing.assert_array_equal(H, model.predict(q, dq))
+    assert not np.array_equal(got[0], got[1])

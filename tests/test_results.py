@@ -154,3 +154,66 @@ def test_a_run_in_two_processes_evaluates_from_its_head_start(waiting, monkeypat
     _, alone = api.execute(api.RunOptions(duration=3.0, figures=False, out=tmp_path / "one"))
     assert {k: v for k, v in ev.metrics.items() if k not in TIMED | {"processes"}} == \
         {k: v for k, v in alone.metrics.items() if k not in TIMED | {"processes"}}
+
+
+def _true_H_both_ways(monkeypatch, scn, res):
+    """H_true of ``res`` computed in this process alone, then with a forked process for the
+    later half of each epoch (the work threshold lowered to any run's)."""
+    from cdl_el import results
+
+    monkeypatch.setenv("CDL_EL_PROCESSES", "1")
+    alone = results._true_H_over_timeline(scn, res)
+    payload_alone = list(scn.plant.payload)
+    started = []
+    original = results._TrueHHelper.start
+
+    def spy(*args):
+        started.append(original(*args))
+        return started[-1]
+
+    monkeypatch.setattr(results._TrueHHelper, "start", spy)
+    monkeypatch.setattr(results, "TRUE_H_SPLIT_WORK", 0)
+    monkeypatch.setenv("CDL_EL_PROCESSES", "2")
+    split = results._true_H_over_timeline(scn, res)
+    assert scn.plant.payload == payload_alone  # the world left as at the last record
+    return alone, split, started
+
+
+def test_true_H_from_two_processes_is_the_same_bit_for_bit(monkeypatch):
+    """A 6 s paper run with a payload event at 3 s (two epochs of about 300 records, each
+    split at a chunk boundary): H_true with a forked process computing the later half of
+    each epoch is H_true computed in one process, bit for bit; the process was started,
+    then reaped, and its folder removed."""
+    from cdl_el.app import plots
+
+    scn = paper_scenario(6.0, events=[{"t": 3.0, "kind": "payload", "agent": 2,
+                                        "mass": 0.5}])
+    res, _ = _run_with_head_start(scn)
+    alone, split, started = _true_H_both_ways(monkeypatch, scn, res)
+    assert len(started) == 1 and started[0] is not None
+    np.testing.assert_array_equal(split, alone)
+    assert not started[0].folder.exists() and started[0].pid not in plots._CHILDREN
+
+
+def test_true_H_is_computed_here_when_the_forked_process_fails(monkeypatch):
+    """The forked process raising (its exit status 1, no file): the caller computes those
+    records itself, with the same numbers, and nothing is left behind."""
+    import os
+
+    from cdl_el import results
+
+    scn = paper_scenario(6.0, events=[{"t": 3.0, "kind": "payload", "agent": 2,
+                                        "mass": 0.5}])
+    res, _ = _run_with_head_start(scn)
+    caller, original = os.getpid(), results._true_H_rows
+
+    def fails_in_the_child(*args):
+        if os.getpid() != caller:
+            raise RuntimeError("the forked process fails")
+        return original(*args)
+
+    monkeypatch.setattr(results, "_true_H_rows", fails_in_the_child)
+    alone, split, started = _true_H_both_ways(monkeypatch, scn, res)
+    assert len(started) == 1 and started[0] is not None
+    np.testing.assert_array_equal(split, alone)
+    assert not started[0].folder.exists()

@@ -61,6 +61,36 @@ def test_others_behind_while_another_process_has_fewer_records():
     assert not page.others_behind(0) and not page.others_behind(1)
 
 
+def test_idle_is_told_the_other_process_is_still_integrating():
+    """The caller's ``idle`` starts with ``waiting()`` true while the other process is held
+    back (a timeline action at its first step sleeps 2 s in that process only), and sees it
+    turn false once that process has written its last record."""
+    import os
+    import time
+
+    scn = paper_scenario(1.0)
+    sim = scn.config["simulation"]
+    caller = os.getpid()
+
+    def hold_back_the_other() -> None:
+        if os.getpid() != caller:
+            time.sleep(2.0)
+
+    seen = []
+
+    def idle(own: SimulationResult, share: tuple[int, int], waiting) -> None:
+        seen.append(waiting())
+        deadline = time.monotonic() + 20.0
+        while waiting() and time.monotonic() < deadline:
+            time.sleep(0.01)
+        seen.append(waiting())
+
+    res = scn.closed_loop().run(sim["duration"], sim["dt"], scn.record_every, scn.window,
+                                sim["divergence_bound"], timeline=[(1, hold_back_the_other)],
+                                processes=2, idle=idle)
+    assert res.extra["processes"] == 2 and seen == [True, False]
+
+
 def test_simulation_time_leaves_out_the_work_done_while_waiting():
     """``idle`` (the caller's next work, while the other processes finish their arms) runs
     once, with the caller's own result and share (the first, a smallest), and its time is

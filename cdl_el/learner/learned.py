@@ -95,7 +95,9 @@ def predict_all(models: Sequence[LearnedModel], q: ArrayLike, dq: ArrayLike) -> 
     # their own, and all their (T, P) features at once could take gigabytes.
     key, S = None, None
     for model in models:
-        centers, eta = np.asarray(model.centers), np.asarray(model.eta)
+        # As gaussian_features reads them: the same bytes of another dtype are other values.
+        centers = np.asarray(model.centers, dtype=float)
+        eta = np.asarray(model.eta, dtype=float)
         this = (centers.shape, centers.tobytes(), eta.shape, eta.tobytes())
         if this != key:
             key, S = this, model.features(q, dq)

@@ -45,6 +45,7 @@ if TYPE_CHECKING:
     #: processes are still integrating (polled between pieces of work).
     Idle = Callable[[SimulationResult, tuple[int, int], Callable[[], bool]], None]
 
+
 def available_processes() -> int:
     """The processes a run may use: the CPUs this process may run on, or the
     ``CDL_EL_PROCESSES`` environment variable (a study's workers set it to 1: they already
@@ -167,8 +168,10 @@ class _Coordination:
         return state != self.RUNNING and mine >= cells[1]
 
     def others_behind(self, me: int) -> bool:
-        """Whether another process has written fewer records than process ``me`` (it is
-        still integrating, when ``me`` has finished)."""
+        """Whether another process has written fewer records than process ``me``: when
+        ``me`` has finished, whether another is still integrating (one that has written its
+        last record may still have a few steps past it, and its result to send). Read
+        without the lock: the counts only grow, so a stale read says True."""
         cells, mine = self._cells, self._counts[me]
         return any(cells[2 + k] < mine for k in range(self._processes) if k != me)
 

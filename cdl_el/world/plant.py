@@ -43,6 +43,9 @@ _CONVENTION = (pin.Convention.WORLD,) if hasattr(pin, "Convention") else ()
 
 #: Largest number of joints in one merged model (bounds Pinocchio Data's O(nv^3) memory).
 MAX_MERGED_DOF = 64
+#: Samples per Coriolis product of :meth:`Plant.true_H`: each chunk is computed on its own,
+#: so any run of whole chunks gives the same numbers as the call over all samples.
+TRUE_H_CHUNK = 256
 
 
 def _prefixed(model: pin.Model, prefix: str) -> pin.Model:
@@ -310,7 +313,7 @@ class Plant:
                                              self._config(agent, q)).copy()
 
     def true_H(self, q: NDArray, dq: NDArray, dqr: NDArray, ddqr: NDArray,
-               chunk: int = 256) -> NDArray:
+               chunk: int = TRUE_H_CHUNK) -> NDArray:
         """H = M(q) qr'' + C(q, q') qr' + g(q) - tau_env(q, q') for samples (..., N, n);
         same shape out.
 
