@@ -262,13 +262,17 @@ def _true_H_over_timeline(scn: Scenario, res: SimulationResult) -> NDArray:
     return H
 
 
-@dataclass
+@dataclass(eq=False)
 class _TrueHHelper:
-    """A forked process computing :func:`_true_H_rows` of some epochs into a file of its
-    own; a figure process's kind (:func:`cdl_el.app.plots.in_child`: a hard exit kills it)."""
+    """A forked process computing :func:`_true_H_rows` of some epochs into a folder of its
+    own; a figure process's kind (:func:`cdl_el.app.plots.in_child`), so that a hard exit
+    (:func:`discard_rendering`) kills it and removes its folder."""
 
     pid: int
     folder: Path
+
+    def __post_init__(self) -> None:
+        _RENDERING.add(self)
 
     @classmethod
     def start(cls, scn: Scenario, res: SimulationResult,
@@ -309,13 +313,15 @@ class _TrueHHelper:
             return [f[f"epoch{k}"] for k in range(len(f.files))]
 
     def discard(self) -> None:
-        """Kill and reap the process unless it was reaped, and remove its folder."""
+        """Kill and reap the process unless it was reaped, and remove its folder; forgotten
+        last (twice is harmless)."""
         if self.pid > 0:
             from cdl_el.app.plots import kill
 
             kill(self.pid)
             self.pid = 0
         shutil.rmtree(self.folder, ignore_errors=True)
+        _RENDERING.discard(self)
 
 
 def figure_context(scn: Scenario) -> tuple[float, list[dict[str, Any]]]:
@@ -413,14 +419,15 @@ class RecordFigures:
         _RENDERING.discard(self)
 
 
-#: The record figures being rendered by this process's children: a hard exit (a second
-#: Ctrl-C, :func:`discard_rendering`) must not leave their processes or folders behind.
-_RENDERING: set[RecordFigures] = set()
+#: The record figures being rendered by this process's children, and the true H being
+#: computed by one: a hard exit (a second Ctrl-C, :func:`discard_rendering`) must not leave
+#: their processes or folders behind.
+_RENDERING: set[RecordFigures | _TrueHHelper] = set()
 
 
 def discard_rendering() -> None:
-    """Stop every figure process this process started and remove the record figures'
-    folders (before a hard exit, which skips ``finally`` blocks)."""
+    """Stop every figure process (and true H process) this process started and remove
+    their folders (before a hard exit, which skips ``finally`` blocks)."""
     # Looked up, not imported: this runs in a signal handler, possibly while the plots
     # module is half imported (it has started no process then).
     stop_children = getattr(sys.modules.get("cdl_el.app.plots"), "stop_children", None)

@@ -217,3 +217,31 @@ def test_true_H_is_computed_here_when_the_forked_process_fails(monkeypatch):
     assert len(started) == 1 and started[0] is not None
     np.testing.assert_array_equal(split, alone)
     assert not started[0].folder.exists()
+
+
+def test_a_hard_exit_stops_the_true_H_process_and_removes_its_folder(monkeypatch):
+    """``discard_rendering`` (what a second Ctrl-C runs before its hard exit) kills a true H
+    process still at work and removes its folder, as it does for the figure processes."""
+    import os
+    import time
+
+    from cdl_el import results
+    from cdl_el.app import plots
+
+    scn = paper_scenario(3.0)
+    res, _ = _run_with_head_start(scn)
+    caller, original = os.getpid(), results._true_H_rows
+
+    def slow_in_the_child(*args):
+        if os.getpid() != caller:
+            time.sleep(60.0)
+        return original(*args)
+
+    monkeypatch.setattr(results, "_true_H_rows", slow_in_the_child)
+    helper = results._TrueHHelper.start(scn, res, results._epochs(scn, res))
+    assert helper is not None and helper.pid in plots._CHILDREN and helper.folder.is_dir()
+    started = time.perf_counter()
+    results.discard_rendering()
+    assert time.perf_counter() - started < 10.0
+    assert helper.pid == 0 and not helper.folder.exists() and helper not in results._RENDERING
+    assert not plots._CHILDREN

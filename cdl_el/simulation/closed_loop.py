@@ -25,7 +25,6 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
@@ -40,9 +39,6 @@ from cdl_el.learner.gains import Gains
 from cdl_el.learner.rbf import LatticeRBF, TrajectoryRBF
 from cdl_el.world.environment import SensorNoise
 from cdl_el.world.plant import Plant
-
-if TYPE_CHECKING:
-    from cdl_el.simulation import shares
 
 
 @dataclass
@@ -72,6 +68,12 @@ class SimulationResult:
     compile_time: float = 0.0
     steps: int = 0
     extra: dict = field(default_factory=dict)
+
+
+#: ``idle(own, share, waiting)`` of :meth:`ClosedLoop.run`: the caller's own result and share
+#: (lo, hi) of the agents, and whether the other processes are still integrating (polled
+#: between pieces of work).
+Idle = Callable[[SimulationResult, tuple[int, int], Callable[[], bool]], None]
 
 
 class ClosedLoop:
@@ -163,7 +165,7 @@ class ClosedLoop:
         noise: SensorNoise | None = None,
         channel: Channel | None = None,
         processes: int = 1,
-        idle: shares.Idle | None = None,
+        idle: Idle | None = None,
     ) -> SimulationResult:
         """Integrate for ``duration`` seconds; see :class:`SimulationResult`.
 

@@ -31,7 +31,6 @@ import signal
 import sys
 import time
 import traceback
-from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -39,11 +38,7 @@ import numpy as np
 from cdl_el.learner import kernels as kn
 
 if TYPE_CHECKING:
-    from cdl_el.simulation.closed_loop import ClosedLoop, SimulationResult
-
-    #: ``idle(own, share, waiting)``: the caller's result and share, and whether the other
-    #: processes are still integrating (polled between pieces of work).
-    Idle = Callable[[SimulationResult, tuple[int, int], Callable[[], bool]], None]
+    from cdl_el.simulation.closed_loop import ClosedLoop, Idle, SimulationResult
 
 
 def available_processes() -> int:
