@@ -191,10 +191,10 @@ def _has_environment_term(scn: Scenario) -> bool:
     return env.preset != "air" or env.joint_friction
 
 
-#: The true H's work, in records times the plant's merged models, from which half of it
-#: goes to a forked process (with two CPUs): a paper run has 30001 x 1, a run of 1000 arms
-#: for 20 s 2001 x 32; a short run is done before a process would have started.
-TRUE_H_SPLIT_WORK = 8192
+#: The least work, in records times the plant's merged models, that is given to a forked
+#: process (with two CPUs): a paper run gives it 15153 x 1, a run of 1000 arms for 20 s
+#: 977 x 32; a short run's is done before a process would have started.
+TRUE_H_SPLIT_WORK = 4096
 
 
 def _epochs(scn: Scenario, res: SimulationResult) -> list[tuple[float, NDArray]]:
@@ -226,10 +226,13 @@ def _true_H_over_timeline(scn: Scenario, res: SimulationResult) -> NDArray:
     """H_true (T, N, n) of every record with the plant as it was at that record: the
     timeline is replayed epoch by epoch (the plant is left as at the last record).
 
-    With two CPUs and at least :data:`TRUE_H_SPLIT_WORK` of work, a forked process computes
-    the second half of each epoch's records meanwhile, from a chunk boundary of
-    :meth:`~cdl_el.world.plant.Plant.true_H` on: every chunk is then computed as in one
-    call over all records, the same numbers bit for bit."""
+    With two CPUs, a forked process computes the second half of each epoch's records
+    meanwhile (when that is at least :data:`TRUE_H_SPLIT_WORK`), from a chunk boundary of
+    :meth:`~cdl_el.world.plant.Plant.true_H` on: the same numbers bit for bit. Every sample
+    is computed on its own there (Pinocchio per sample, the Coriolis product one
+    matrix-vector product per sample), and a cut at a whole chunk also gives every chunk
+    the same memory alignment as in one call over all records, for a BLAS whose results
+    would depend on it."""
     from cdl_el.simulation.shares import available_processes
     from cdl_el.world.plant import TRUE_H_CHUNK
 
@@ -240,10 +243,10 @@ def _true_H_over_timeline(scn: Scenario, res: SimulationResult) -> NDArray:
     later = [(t0, rows[cut:]) for (t0, rows), cut in zip(epochs, cuts, strict=True)
              if 0 < cut < len(rows)]
     helper = None
-    if (later and available_processes() >= 2
-            and len(res.t) * len(scn.plant.groups) >= TRUE_H_SPLIT_WORK):
-        helper = _TrueHHelper.start(scn, res, later)
     try:
+        if (available_processes() >= 2 and sum(len(rows) for _, rows in later)
+                * len(scn.plant.groups) >= TRUE_H_SPLIT_WORK):
+            helper = _TrueHHelper.start(scn, res, later)
         here = epochs if helper is None else [
             (t0, rows[:cut] if 0 < cut < len(rows) else rows)
             for (t0, rows), cut in zip(epochs, cuts, strict=True)]
@@ -287,9 +290,13 @@ class _TrueHHelper:
         except OSError:
             return None
         helper = cls(0, folder)
+        caller = os.getpid()
 
         def work() -> None:
             parts = _true_H_rows(scn, res, epochs)
+            if os.getppid() != caller:  # the caller was killed: nobody will read it
+                shutil.rmtree(folder, ignore_errors=True)
+                return
             write_npz(folder / "part.tmp", {f"epoch{k}": p for k, p in enumerate(parts)})
             (folder / "part.tmp").rename(folder / "part.npz")  # complete, or absent
 
@@ -298,13 +305,21 @@ class _TrueHHelper:
         except OSError:  # no process (fork: EAGAIN, ENOMEM)
             helper.discard()
             return None
+        except BaseException:  # (a Ctrl-C as the signals are given back after the fork)
+            helper.discard()
+            raise
         return helper
 
     def result(self) -> list[NDArray] | None:
         """Wait for the process: its H per epoch, or None if it failed."""
         from cdl_el.app.plots import reap
 
-        status = reap(self.pid)
+        if self.pid <= 0:  # (reaped already: waitpid(0) would reap any child)
+            return None
+        try:
+            status = reap(self.pid)
+        except ChildProcessError:  # reaped by someone else (SIGCHLD ignored by a host)
+            status = -1
         self.pid = 0
         path = self.folder / "part.npz"
         if status != 0 or not path.is_file():

@@ -158,39 +158,48 @@ def test_a_run_in_two_processes_evaluates_from_its_head_start(waiting, monkeypat
 
 def _true_H_both_ways(monkeypatch, scn, res):
     """H_true of ``res`` computed in this process alone, then with a forked process for the
-    later half of each epoch (the work threshold lowered to any run's)."""
+    later half of each epoch (the work threshold lowered to any run's); with the helpers
+    started and what each one's process returned (None: it failed)."""
     from cdl_el import results
 
     monkeypatch.setenv("CDL_EL_PROCESSES", "1")
     alone = results._true_H_over_timeline(scn, res)
     payload_alone = list(scn.plant.payload)
-    started = []
-    original = results._TrueHHelper.start
+    started, returned = [], []
+    original_start, original_result = results._TrueHHelper.start, results._TrueHHelper.result
 
-    def spy(*args):
-        started.append(original(*args))
+    def spy_start(*args):
+        started.append(original_start(*args))
         return started[-1]
 
-    monkeypatch.setattr(results._TrueHHelper, "start", spy)
+    def spy_result(self):
+        returned.append(original_result(self))
+        return returned[-1]
+
+    monkeypatch.setattr(results._TrueHHelper, "start", spy_start)
+    monkeypatch.setattr(results._TrueHHelper, "result", spy_result)
     monkeypatch.setattr(results, "TRUE_H_SPLIT_WORK", 0)
     monkeypatch.setenv("CDL_EL_PROCESSES", "2")
     split = results._true_H_over_timeline(scn, res)
     assert scn.plant.payload == payload_alone  # the world left as at the last record
-    return alone, split, started
+    return alone, split, started, returned
 
 
-def test_true_H_from_two_processes_is_the_same_bit_for_bit(monkeypatch):
+@pytest.mark.parametrize("world", ["air", "underwater"])
+def test_true_H_from_two_processes_is_the_same_bit_for_bit(world, monkeypatch):
     """A 6 s paper run with a payload event at 3 s (two epochs of about 300 records, each
-    split at a chunk boundary): H_true with a forked process computing the later half of
-    each epoch is H_true computed in one process, bit for bit; the process was started,
-    then reaped, and its folder removed."""
+    split at a chunk boundary), in air and under water (the environment's torque in H):
+    H_true with a forked process computing the later half of each epoch is H_true computed
+    in one process, bit for bit; the process returned its part (the caller did not
+    compute it instead), was reaped, and its folder removed."""
     from cdl_el.app import plots
 
-    scn = paper_scenario(6.0, events=[{"t": 3.0, "kind": "payload", "agent": 2,
-                                        "mass": 0.5}])
+    scn = paper_scenario(6.0, environment={"preset": world},
+                         events=[{"t": 3.0, "kind": "payload", "agent": 2, "mass": 0.5}])
     res, _ = _run_with_head_start(scn)
-    alone, split, started = _true_H_both_ways(monkeypatch, scn, res)
+    alone, split, started, returned = _true_H_both_ways(monkeypatch, scn, res)
     assert len(started) == 1 and started[0] is not None
+    assert len(returned) == 1 and returned[0] is not None and len(returned[0]) == 2
     np.testing.assert_array_equal(split, alone)
     assert not started[0].folder.exists() and started[0].pid not in plots._CHILDREN
 
@@ -213,8 +222,8 @@ def test_true_H_is_computed_here_when_the_forked_process_fails(monkeypatch):
         return original(*args)
 
     monkeypatch.setattr(results, "_true_H_rows", fails_in_the_child)
-    alone, split, started = _true_H_both_ways(monkeypatch, scn, res)
-    assert len(started) == 1 and started[0] is not None
+    alone, split, started, returned = _true_H_both_ways(monkeypatch, scn, res)
+    assert len(started) == 1 and started[0] is not None and returned == [None]
     np.testing.assert_array_equal(split, alone)
     assert not started[0].folder.exists()
 
@@ -245,3 +254,32 @@ def test_a_hard_exit_stops_the_true_H_process_and_removes_its_folder(monkeypatch
     assert time.perf_counter() - started < 10.0
     assert helper.pid == 0 and not helper.folder.exists() and helper not in results._RENDERING
     assert not plots._CHILDREN
+
+
+def test_a_ctrl_c_as_the_true_H_process_starts_leaves_nothing_behind(monkeypatch):
+    """A KeyboardInterrupt raised as the forked process has just started (when the signals
+    held across the fork are given back): the process is killed and reaped, its folder
+    removed, and the interrupt reaches the caller."""
+    import time
+
+    from cdl_el import results
+    from cdl_el.app import plots
+
+    scn = paper_scenario(3.0)
+    res, _ = _run_with_head_start(scn)
+    original = plots.in_child
+
+    def interrupted(work, started=None):
+        original(lambda: time.sleep(60.0), started=started)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(plots, "in_child", interrupted)
+    monkeypatch.setattr(results, "TRUE_H_SPLIT_WORK", 0)
+    monkeypatch.setenv("CDL_EL_PROCESSES", "2")
+    folders = []
+    monkeypatch.setattr(results._TrueHHelper, "__post_init__",
+                        lambda self: (folders.append(self.folder), results._RENDERING.add(self)))
+    with pytest.raises(KeyboardInterrupt):
+        results._true_H_over_timeline(scn, res)
+    assert len(folders) == 1 and not folders[0].exists()
+    assert not plots._CHILDREN and not results._RENDERING

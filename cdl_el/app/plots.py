@@ -55,8 +55,10 @@ def in_child(work: Callable[[], None], started: Callable[[int], None] | None = N
 
 def reap(pid: int) -> int:
     """Wait for figure process ``pid``; its wait status (0: it wrote its figures)."""
-    status = os.waitpid(pid, 0)[1]
-    _CHILDREN.discard(pid)
+    try:
+        status = os.waitpid(pid, 0)[1]
+    finally:  # (also when it was reaped by someone else: the pid is no longer ours)
+        _CHILDREN.discard(pid)
     return status
 
 
