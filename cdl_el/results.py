@@ -238,18 +238,19 @@ def _true_H_over_timeline(scn: Scenario, res: SimulationResult) -> NDArray:
 
     epochs = _epochs(scn, res)
     H = np.empty_like(res.q)
-    # Halves to the nearest chunk boundary (the caller has the rest of the evaluation too).
-    cuts = [round(len(rows) / 2 / TRUE_H_CHUNK) * TRUE_H_CHUNK for _, rows in epochs]
+    # Halves to the nearest chunk boundary (the caller has the rest of the evaluation too);
+    # an epoch of less than half a chunk stays whole.
+    cuts = [round(len(rows) / 2 / TRUE_H_CHUNK) * TRUE_H_CHUNK or len(rows)
+            for _, rows in epochs]
     later = [(t0, rows[cut:]) for (t0, rows), cut in zip(epochs, cuts, strict=True)
-             if 0 < cut < len(rows)]
+             if cut < len(rows)]
     helper = None
     try:
         if (available_processes() >= 2 and sum(len(rows) for _, rows in later)
                 * len(scn.plant.groups) >= TRUE_H_SPLIT_WORK):
             helper = _TrueHHelper.start(scn, res, later)
         here = epochs if helper is None else [
-            (t0, rows[:cut] if 0 < cut < len(rows) else rows)
-            for (t0, rows), cut in zip(epochs, cuts, strict=True)]
+            (t0, rows[:cut]) for (t0, rows), cut in zip(epochs, cuts, strict=True)]
         for (_, rows), part in zip(here, _true_H_rows(scn, res, here), strict=True):
             H[rows] = part
         if helper is not None:
@@ -265,17 +266,34 @@ def _true_H_over_timeline(scn: Scenario, res: SimulationResult) -> NDArray:
     return H
 
 
-@dataclass(eq=False)
-class _TrueHHelper:
-    """A forked process computing :func:`_true_H_rows` of some epochs into a folder of its
-    own; a figure process's kind (:func:`cdl_el.app.plots.in_child`), so that a hard exit
-    (:func:`discard_rendering`) kills it and removes its folder."""
+@dataclass(eq=False)  # hashed by identity: kept in _RENDERING
+class _ForkedWork:
+    """A process this one forked (:func:`cdl_el.app.plots.in_child`) and the folder it
+    writes into, registered from its making on: a hard exit (:func:`discard_rendering`)
+    kills the process and removes the folder."""
 
-    pid: int
+    pid: int  # 0 until the process is started, and once it is reaped
     folder: Path
 
     def __post_init__(self) -> None:
         _RENDERING.add(self)
+
+    def discard(self) -> None:
+        """Kill and reap the process unless it was reaped already, and remove its folder;
+        forgotten last, so that a hard exit meanwhile still finds it (twice is harmless)."""
+        if self.pid > 0:
+            from cdl_el.app.plots import kill
+
+            kill(self.pid)
+            self.pid = 0
+        shutil.rmtree(self.folder, ignore_errors=True)
+        _RENDERING.discard(self)
+
+
+@dataclass(eq=False)
+class _TrueHHelper(_ForkedWork):
+    """A forked process computing :func:`_true_H_rows` of some epochs into a folder of its
+    own."""
 
     @classmethod
     def start(cls, scn: Scenario, res: SimulationResult,
@@ -327,17 +345,6 @@ class _TrueHHelper:
         with np.load(path) as f:
             return [f[f"epoch{k}"] for k in range(len(f.files))]
 
-    def discard(self) -> None:
-        """Kill and reap the process unless it was reaped, and remove its folder; forgotten
-        last (twice is harmless)."""
-        if self.pid > 0:
-            from cdl_el.app.plots import kill
-
-            kill(self.pid)
-            self.pid = 0
-        shutil.rmtree(self.folder, ignore_errors=True)
-        _RENDERING.discard(self)
-
 
 def figure_context(scn: Scenario) -> tuple[float, list[dict[str, Any]]]:
     """The transient the figures shade and judging skips (``metrics.transient``, at most a
@@ -348,8 +355,8 @@ def figure_context(scn: Scenario) -> tuple[float, list[dict[str, Any]]]:
                        for e, t in zip(scn.events, scn.event_times(), strict=True)]
 
 
-@dataclass(eq=False)  # hashed by identity: kept in _RENDERING
-class RecordFigures:
+@dataclass(eq=False)
+class RecordFigures(_ForkedWork):
     """Figures drawn from the records alone, being rendered by a forked process into
     ``folder`` (:func:`start_record_figures`).
 
@@ -357,17 +364,12 @@ class RecordFigures:
     process takes them in order, and the caller, once done with its own work, takes the
     last unclaimed ones (:meth:`claim_last`), so that neither waits long on the other."""
 
-    pid: int  # 0 until the process is started
-    folder: Path
     #: The figures this process claimed (in the rendering process: those it claimed).
     claimed: list[str] = field(default_factory=list)
     #: Those of them drawn into ``folder`` before the process started (while the other
     #: processes finished their arms), with the number of records they were drawn from:
     #: collected with the process's own.
     predrawn: dict[str, int] = field(default_factory=dict)
-
-    def __post_init__(self) -> None:
-        _RENDERING.add(self)
 
     def claim(self, name: str) -> bool:
         """Whether this caller now owns figure ``name`` (nobody had claimed it)."""
@@ -422,22 +424,11 @@ class RecordFigures:
         self.claimed.remove(name)
         del self.predrawn[name]
 
-    def discard(self) -> None:
-        """Kill and reap the process unless it was reaped already, and remove its folder;
-        forgotten last, so that a hard exit meanwhile still finds it (twice is harmless)."""
-        if self.pid > 0:  # (0: not started, or reaped)
-            from cdl_el.app.plots import kill
-
-            kill(self.pid)
-            self.pid = 0
-        shutil.rmtree(self.folder, ignore_errors=True)
-        _RENDERING.discard(self)
-
 
 #: The record figures being rendered by this process's children, and the true H being
 #: computed by one: a hard exit (a second Ctrl-C, :func:`discard_rendering`) must not leave
 #: their processes or folders behind.
-_RENDERING: set[RecordFigures | _TrueHHelper] = set()
+_RENDERING: set[_ForkedWork] = set()
 
 
 def discard_rendering() -> None:
