@@ -29,8 +29,11 @@ import pytest
 from cdl_el.app.cli import main
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
-pytestmark = pytest.mark.skipif(CHROMIUM is None, reason="no Chromium found (apt-get install "
-                                                         "chromium)")
+# One worker launches the browser and computes the module's runs (pytest -n: module
+# fixtures are per worker; split over two workers, both would compute them).
+pytestmark = [pytest.mark.skipif(CHROMIUM is None, reason="no Chromium found (apt-get install "
+                                                          "chromium)"),
+              pytest.mark.xdist_group("playback")]
 ARGS = ["--no-sandbox", "--enable-unsafe-swiftshader", "--disable-background-networking",
         "--disable-component-update", "--disable-sync", "--no-first-run",
         "--use-angle=swiftshader"]

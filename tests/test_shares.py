@@ -285,3 +285,43 @@ def test_a_failing_process_stops_the_others_and_its_error_surfaces():
         scn.closed_loop().run(30.0, 1e-3, 10, None, 1e3, should_stop=count,
                               timeline=[(1000, fail_in_the_child)], processes=2)
     assert calls[0] < 1500  # of 3001 records
+
+
+def test_records_and_weights_come_through_shared_memory_not_the_pipe(monkeypatch):
+    """The other process's records and weights reach the caller through the memory they
+    share: what comes through the pipe (status, counts, no centres for a lattice) pickles
+    to under 1 kB, against 480 kB of that process's records, and the run's numbers are one
+    process's."""
+    import pickle
+
+    piped = []
+    read = shares._SharedPart.read
+
+    def spy(self, part):
+        piped.append(len(pickle.dumps(part, protocol=pickle.HIGHEST_PROTOCOL)))
+        return read(self, part)
+
+    monkeypatch.setattr(shares._SharedPart, "read", spy)
+    scn = paper_scenario(10.0, learning={"window": [5.0, 10.0]})
+    two = _run(scn, 2)
+    assert len(piped) == 1 and piped[0] < 1000, piped
+    assert _largest_difference(_run(scn, 1), two) == 0.0
+
+
+def test_a_process_killed_without_a_result_is_an_error_naming_its_agents():
+    """The other process killed (SIGKILL, as the kernel's out-of-memory killer does) 1 s
+    into a 3 s run: the caller raises, naming that process's agents and the wait status,
+    instead of reading what it never wrote."""
+    import os
+    import signal
+
+    parent = os.getpid()
+
+    def die_in_the_child() -> None:
+        if os.getpid() != parent:
+            os.kill(os.getpid(), signal.SIGKILL)
+
+    scn = paper_scenario(3.0)
+    with pytest.raises(RuntimeError, match=r"agents 3-5 ended without a result .*killed"):
+        scn.closed_loop().run(3.0, 1e-3, 10, None, 1e3, timeline=[(1000, die_in_the_child)],
+                              processes=2)

@@ -41,6 +41,13 @@ from cdl_el.world.environment import SensorNoise
 from cdl_el.world.plant import Plant
 
 
+def steps_and_records(duration: float, dt: float, record_every: int) -> tuple[int, int]:
+    """The RK4 steps of a run of ``duration`` seconds at step ``dt`` [s], and the records
+    it keeps, one every ``record_every`` steps from t = 0 on (both ends included)."""
+    steps = int(round(duration / dt))
+    return steps, steps // record_every + 1
+
+
 @dataclass
 class SimulationResult:
     """Recorded signals of one run (T records, N agents, n joints, P neurons)."""
@@ -237,10 +244,9 @@ class ClosedLoop:
         meaningless."""
         N, n, P, m = self.N, self.n, self.P, self.m
         g, net, graph = self.gains, self.network, self.graph
-        steps = int(round(duration / dt))
+        steps, n_rec = steps_and_records(duration, dt, record_every)
         if window is None:
             window = learning_window(None, duration)
-        n_rec = steps // record_every + 1
         ws = kn.build_workspace(
             self.x0, N, n, P, h=dt, gains=g, network=net, graph=graph, A0=self.leader.A0,
             centers=self.centers, active=self.active, adapt=self.adapt,

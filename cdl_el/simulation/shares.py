@@ -7,8 +7,9 @@ and the arms, layer 2 and weights of its own share, with the same RK4 steps in t
 order: each agent's numbers are the ones one process computes (bit for bit on the paper in
 two processes; to round-off, 1e-13, where an arm is alone in its share, as Pinocchio's ABA
 rounds a smaller merged model differently; ``tests/test_shares.py``), and the processes
-exchange nothing until the end, when each child sends its share's records and weights to
-the parent through a pipe.
+exchange nothing until the end, when each child writes its share's records and weights into
+memory it shares with the parent (:class:`_SharedPart`) and sends the rest of its result
+(status, counts, centres) through a pipe.
 
 The parent integrates the first share itself, reports progress and polls ``should_stop``.
 A stop, a divergence or a failure in any process goes through a shared page
@@ -23,6 +24,7 @@ from __future__ import annotations
 
 import contextlib
 import itertools
+import math
 import mmap
 import multiprocessing
 import os
@@ -36,6 +38,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from cdl_el.learner import kernels as kn
+from cdl_el.simulation.closed_loop import steps_and_records
 
 if TYPE_CHECKING:
     from cdl_el.simulation.closed_loop import ClosedLoop, Idle, SimulationResult
@@ -182,6 +185,60 @@ class _Coordination:
             self._cells[0] = max(self._cells[0], why)
 
 
+class _SharedPart:
+    """Memory one child shares with the parent, mapped before the fork: the child writes
+    its share's records and weights into it, the parent copies them from there into the
+    run's arrays.
+
+    Pickled through the pipe, 1000 agents' 160 MB of records took 0.3-0.9 s after the
+    last share was integrated (pickling, the pipe's 64 kB at a time, unpickling, each a
+    copy). Here the child writes them once, while the parent may still be integrating,
+    and the parent reads them in place. Layout: each of ``kn.RECORDED_SIGNALS`` as
+    (records, agents, n), then ``W_final`` and ``W_bar`` as (agents, P, n), float64.
+    """
+
+    ARRAYS = (*kn.RECORDED_SIGNALS, "W_final", "W_bar")
+
+    def __init__(self, records: int, agents: int, n: int, P: int) -> None:
+        self._layout: dict[str, tuple[int, tuple[int, ...]]] = {}
+        offset = 0
+        for key in self.ARRAYS:
+            shape = (records, agents, n) if key in kn.RECORDED_SIGNALS else (agents, P, n)
+            self._layout[key] = (offset, shape)
+            offset += 8 * math.prod(shape)
+        # Anonymous and shared: no file, and pages only where the child writes.
+        self._buffer = mmap.mmap(-1, max(offset, 1))
+
+    def view(self, key: str) -> np.ndarray:
+        """The array ``key`` in the shared memory (writable)."""
+        offset, shape = self._layout[key]
+        return np.frombuffer(self._buffer, np.float64, math.prod(shape), offset).reshape(shape)
+
+    def write(self, res: SimulationResult, share: tuple[int, int]) -> dict:
+        """In the child: share's records and weights of ``res`` into the shared memory;
+        returns the rest of its part (:func:`_outcome`, active counts, centres), which
+        goes through the pipe."""
+        lo, hi = share
+        kept = len(res.t)
+        for key in kn.RECORDED_SIGNALS:
+            self.view(key)[:kept] = getattr(res, key)[:, lo:hi]
+        self.view("W_final")[...] = res.W_final[lo:hi]
+        if res.W_bar is not None:
+            self.view("W_bar")[...] = res.W_bar[lo:hi]
+        centers = res.extra["centers"]
+        return {**_outcome(res), "has_W_bar": res.W_bar is not None,
+                "active": res.extra["active"][lo:hi].copy(),
+                "centers": None if centers is None else centers[lo:hi]}
+
+    def read(self, part: dict) -> dict:
+        """In the parent: the child's ``part`` (from the pipe) with its arrays, views of the
+        shared memory (valid until the last of them is dropped)."""
+        kept = part["records_kept"]
+        return {**part, "records": {k: self.view(k)[:kept] for k in kn.RECORDED_SIGNALS},
+                "W_final": self.view("W_final"),
+                "W_bar": self.view("W_bar") if part["has_W_bar"] else None}
+
+
 def run_in_shares(loop: ClosedLoop, arguments: dict[str, Any], processes: int,
                   idle: Idle | None = None) -> SimulationResult:
     """:meth:`ClosedLoop.run` (``arguments``: its arguments up to ``channel``, by name)
@@ -200,13 +257,16 @@ def run_in_shares(loop: ClosedLoop, arguments: dict[str, Any], processes: int,
     kn.compile_stage_kernel()
     size = loop.N * loop.n
     loop.plant.bind(np.zeros(size), np.zeros(size), np.zeros(size))()
+    records = steps_and_records(arguments["duration"], arguments["dt"],
+                                arguments["record_every"])[1]
     parent = os.getpid()
-    children: list[tuple[int, int, tuple[int, int]]] = []
+    children: list[tuple[int, int, tuple[int, int], _SharedPart]] = []
     try:
         # SIGINT (a terminal's Ctrl-C goes to the whole group) and SIGTERM are the parent's
         # to act on: held across the fork, ignored by the children.
         with stop_signals_held() as blocked:
             for me, share in enumerate(shares[1:], start=1):
+                shared = _SharedPart(records, share[1] - share[0], loop.n, loop.P)
                 read, write = os.pipe()
                 try:
                     pid = os.fork()
@@ -216,9 +276,9 @@ def run_in_shares(loop: ClosedLoop, arguments: dict[str, Any], processes: int,
                     raise
                 if pid == 0:  # pragma: no cover - runs in the child (coverage not kept)
                     os.close(read)
-                    _child(loop, arguments, share, me, page, parent, write, blocked)
+                    _child(loop, arguments, share, me, page, parent, write, blocked, shared)
                 os.close(write)
-                children.append((pid, read, share))
+                children.append((pid, read, share, shared))
 
         def parent_should_stop() -> bool:
             return page.record(0, should_stop is not None and should_stop())
@@ -228,11 +288,12 @@ def run_in_shares(loop: ClosedLoop, arguments: dict[str, Any], processes: int,
         finished, reading = [time.perf_counter()], 0.0
         if own.status == "diverged":
             page.stop(page.DIVERGED, 0, len(own.t) + 1)
-        parts = [(shares[0], _share_of(own, shares[0]))]
+        # The caller's own share is in ``own`` already: only its outcome is needed.
+        parts = [(shares[0], _outcome(own))]
         if idle is not None and own.status == "completed":
             idle(own, shares[0], lambda: page.others_behind(0))
         while children:
-            pid, read, share = children[0]
+            pid, read, share, shared = children[0]
             with os.fdopen(read, "rb") as pipe:
                 data = pipe.read()
             _, status = os.waitpid(pid, 0)
@@ -246,14 +307,14 @@ def run_in_shares(loop: ClosedLoop, arguments: dict[str, Any], processes: int,
                                    f"{status}: killed, e.g. out of memory?)"}
             if "error" in result:
                 raise RuntimeError(result["error"])
+            parts.append((share, shared.read(result)))
             reading += time.perf_counter() - loading
             finished.append(result["finished"])
-            parts.append((share, result))
         # Until the last share was integrated, and its reading back: ``idle``'s own work
         # (the next step's, e.g. a figure) is not the simulation's.
         wall = max(finished) - started + reading
     finally:
-        for pid, read, _ in children:  # the parent failed: the children must not outlive it
+        for pid, read, _, _ in children:  # the parent failed: the children must not outlive it
             with contextlib.suppress(OSError):
                 os.kill(pid, signal.SIGKILL)
             with contextlib.suppress(OSError):
@@ -264,9 +325,10 @@ def run_in_shares(loop: ClosedLoop, arguments: dict[str, Any], processes: int,
 
 
 def _child(loop: ClosedLoop, arguments: dict[str, Any], share: tuple[int, int], me: int,
-           page: _Coordination, parent: int, write: int,
-           blocked: set) -> None:  # pragma: no cover - runs in the child
-    """Integrate ``share``, send its part through ``write``, and exit (never returns)."""
+           page: _Coordination, parent: int, write: int, blocked: set,
+           shared: _SharedPart) -> None:  # pragma: no cover - runs in the child
+    """Integrate ``share``, write its records and weights into ``shared`` and the rest of
+    its part through ``write``, and exit (never returns)."""
     code = 0
     try:
         leave_stop_signals_to_parent(blocked)
@@ -288,7 +350,7 @@ def _child(loop: ClosedLoop, arguments: dict[str, Any], share: tuple[int, int], 
                                 "monitor": None}, share=share)
         if res.status == "diverged":
             page.stop(page.DIVERGED, me, len(res.t) + 1)
-        part = _share_of(res, share)
+        part = shared.write(res, share)
         part["finished"] = time.perf_counter()  # (system-wide: comparable in the parent)
         payload = pickle.dumps(part, protocol=pickle.HIGHEST_PROTOCOL)
     except BaseException:
@@ -302,23 +364,16 @@ def _child(loop: ClosedLoop, arguments: dict[str, Any], share: tuple[int, int], 
         os._exit(code)
 
 
-def _share_of(res: SimulationResult, share: tuple[int, int]) -> dict:
-    """The part of a result that belongs to agents share[0]..share[1]-1."""
-    lo, hi = share
-    centers = res.extra["centers"]
-    return {
-        "records": {k: getattr(res, k)[:, lo:hi].copy() for k in kn.RECORDED_SIGNALS},
-        "W_final": res.W_final[lo:hi].copy(),
-        "W_bar": None if res.W_bar is None else res.W_bar[lo:hi].copy(),
-        "active": res.extra["active"][lo:hi].copy(),
-        "centers": None if centers is None else centers[lo:hi],
-        "status": res.status, "message": res.message, "steps": res.steps,
-        "records_kept": len(res.t), "window_samples": res.window_samples,
-    }
+def _outcome(res: SimulationResult) -> dict:
+    """How a process's integration ended: status, message, steps, records kept."""
+    return {"status": res.status, "message": res.message, "steps": res.steps,
+            "records_kept": len(res.t), "window_samples": res.window_samples}
 
 
 def _assemble(own: SimulationResult, parts: list, wall: float) -> SimulationResult:
-    """One result from the shares' parts, cut to the records every process has."""
+    """One result from the shares' parts, cut to the records every process has: ``own``
+    (the caller's result, its share's arrays in place) with the arrays of the other parts
+    (:meth:`_SharedPart.read`) copied in."""
     keep = min(p["records_kept"] for _, p in parts)
     # A divergence is the run's only where the kept records end (not after a stop).
     diverged = [p for _, p in parts if p["status"] == "diverged" and p["records_kept"] == keep]
@@ -330,12 +385,13 @@ def _assemble(own: SimulationResult, parts: list, wall: float) -> SimulationResu
         message = next(p["message"] for _, p in parts if p["status"] == "interrupted")
     else:
         status, message = own.status, own.message
+    others = [(share, p) for share, p in parts if "records" in p]
     for key in kn.RECORDED_SIGNALS:
         signal_ = getattr(own, key)[:keep]
-        for (lo, hi), p in parts:
+        for (lo, hi), p in others:
             signal_[:, lo:hi] = p["records"][key][:keep]
         setattr(own, key, signal_)
-    for (lo, hi), p in parts:
+    for (lo, hi), p in others:
         own.W_final[lo:hi] = p["W_final"]
         if own.W_bar is not None and p["W_bar"] is not None:
             own.W_bar[lo:hi] = p["W_bar"]
