@@ -285,6 +285,7 @@ def run_case(case: Case) -> dict[str, Any]:
     from threadpoolctl import threadpool_limits
 
     from cdl_el.api import execute
+    from cdl_el.simulation.shares import processes_limited
 
     out = Path(case.options.out)
     if case.error is not None:
@@ -298,8 +299,9 @@ def run_case(case: Case) -> dict[str, Any]:
         shutil.rmtree(out)
     started = time.perf_counter()
     try:
-        # A worker is one core of the study already: its runs stay in its process.
-        with threadpool_limits(limits=1), _environment(CDL_EL_PROCESSES="1"):
+        # A worker is one core of the study already: its runs stay in its process (and a
+        # process with Dask's threads must not fork), in this thread whatever the others do.
+        with threadpool_limits(limits=1), processes_limited(1):
             execute(case.options)
     except CdlError as exc:
         return _failed_row(case, "error", str(exc), time.perf_counter() - started)
@@ -349,21 +351,6 @@ def _interrupt_flag():
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
-
-
-@contextlib.contextmanager
-def _environment(**values: str):
-    """Environment variables set for the duration of a block, restored after it."""
-    before = {k: os.environ.get(k) for k in values}
-    os.environ.update(values)
-    try:
-        yield
-    finally:
-        for k, v in before.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
 
 
 # --- the engine -----------------------------------------------------------------------------

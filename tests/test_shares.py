@@ -135,6 +135,54 @@ def test_split_sizes_and_the_environment_override(monkeypatch):
     assert shares.available_processes() >= 1
 
 
+def test_a_process_limit_is_the_calling_threads_alone(monkeypatch):
+    """processes_limited(1) bounds available_processes() in its thread for its block only:
+    thread A enters, thread B enters, A leaves, and B (a second case on the same Dask
+    worker) is still limited, while the main thread outside saw CDL_EL_PROCESSES all
+    along; a limit below 1 is refused."""
+    import threading
+
+    monkeypatch.setenv("CDL_EL_PROCESSES", "4")
+    seen: dict[str, list[int]] = {"A": [], "B": [], "main": []}
+    a_in, b_in, a_out, b_checked = (threading.Event() for _ in range(4))
+
+    def case_a() -> None:
+        with shares.processes_limited(1):
+            seen["A"].append(shares.available_processes())
+            a_in.set()
+            b_in.wait(10)
+        seen["A"].append(shares.available_processes())
+        a_out.set()
+
+    def case_b() -> None:
+        a_in.wait(10)
+        with shares.processes_limited(1):
+            seen["B"].append(shares.available_processes())
+            b_in.set()
+            a_out.wait(10)
+            seen["B"].append(shares.available_processes())  # A has left its block
+        b_checked.set()
+
+    threads = [threading.Thread(target=case_a), threading.Thread(target=case_b)]
+    for t in threads:
+        t.start()
+    b_in.wait(10)
+    seen["main"].append(shares.available_processes())
+    for t in threads:
+        t.join(10)
+    assert b_checked.is_set()
+    assert seen == {"A": [1, 4], "B": [1, 1], "main": [4]}
+    with shares.processes_limited(8):  # an upper bound: never more than there is
+        assert shares.available_processes() == 4
+        with shares.processes_limited(2):
+            assert shares.available_processes() == 2
+            with shares.processes_limited(3):  # nested, the smaller limit holds
+                assert shares.available_processes() == 2
+        assert shares.available_processes() == 4
+    with pytest.raises(ValueError, match="positive integer"), shares.processes_limited(0):
+        pass
+
+
 def test_two_processes_give_the_numbers_of_one_bit_for_bit():
     """The paper scenario, 10 s, in 2 processes: every record, the final and the averaged
     weights equal one process's exactly; 3 and 5 processes agree to round-off (<= 1e-12:

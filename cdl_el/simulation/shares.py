@@ -23,6 +23,7 @@ forking is unsafe (macOS), a run stays in one process.
 from __future__ import annotations
 
 import contextlib
+import contextvars
 import itertools
 import math
 import mmap
@@ -44,20 +45,47 @@ if TYPE_CHECKING:
     from cdl_el.simulation.closed_loop import ClosedLoop, Idle, SimulationResult
 
 
+#: The limit :func:`processes_limited` puts on :func:`available_processes`, in the calling
+#: thread only (a new thread starts without it).
+_PROCESS_LIMIT: contextvars.ContextVar[int | None] = contextvars.ContextVar(
+    "cdl_el_process_limit", default=None)
+
+
+@contextlib.contextmanager
+def processes_limited(limit: int):
+    """:func:`available_processes` at most ``limit`` in this thread for the block: a
+    study's case runs under ``processes_limited(1)``, as its worker already takes a core
+    and a process with Dask's threads must not fork. Unlike setting ``CDL_EL_PROCESSES``
+    for the block, it is the calling thread's alone: cases on several threads of one Dask
+    worker cannot end each other's limit (the variable is process-wide). Nested, the
+    smaller limit holds."""
+    if int(limit) != limit or limit < 1:
+        raise ValueError(f"a process limit is a positive integer, got {limit!r}")
+    outer = _PROCESS_LIMIT.get()
+    token = _PROCESS_LIMIT.set(int(limit) if outer is None else min(outer, int(limit)))
+    try:
+        yield
+    finally:
+        _PROCESS_LIMIT.reset(token)
+
+
 def available_processes() -> int:
     """The processes a run may use: the CPUs this process may run on, or the
-    ``CDL_EL_PROCESSES`` environment variable (a study's workers set it to 1: they already
-    take one core each): an upper bound, also on an explicit ``simulation.processes``;
-    1 where processes cannot be forked safely."""
+    ``CDL_EL_PROCESSES`` environment variable, at most the limit of
+    :func:`processes_limited` in this thread: an upper bound, also on an explicit
+    ``simulation.processes``; 1 where processes cannot be forked safely."""
     if not hasattr(os, "fork") or sys.platform == "darwin":  # pragma: no cover
         return 1  # Windows cannot fork; macOS's system libraries are not fork-safe
+    limit = _PROCESS_LIMIT.get()
     env = os.environ.get("CDL_EL_PROCESSES", "").strip()
     if env.isdigit() and int(env) >= 1:
-        return int(env)
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # pragma: no cover - not Linux
-        return os.cpu_count() or 1
+        available = int(env)
+    else:
+        try:
+            available = len(os.sched_getaffinity(0))
+        except AttributeError:  # pragma: no cover - not Linux
+            available = os.cpu_count() or 1
+    return available if limit is None else min(available, limit)
 
 
 @contextlib.contextmanager
