@@ -27,6 +27,15 @@ from cdl_el.app.cli import main
 
 REPO = Path(__file__).resolve().parents[1]
 
+#: A one-joint pendulum, 1 kg at 0.25 m: the tests' smallest valid URDF, and the base that
+#: the URDF-error tests break one attribute of at a time.
+PENDULUM_URDF = """<robot name="pendulum"><link name="base"/>
+  <link name="rod"><inertial><origin xyz="0.25 0 0" rpy="0 0 0"/><mass value="1"/>
+    <inertia ixx="1e-4" ixy="0" ixz="0" iyy="0.02" iyz="0" izz="0.02"/></inertial></link>
+  <joint name="j" type="revolute"><parent link="base"/><child link="rod"/>
+    <axis xyz="0 -1 0"/><limit lower="-2" upper="2" effort="10" velocity="10"/></joint>
+</robot>"""
+
 
 def run_cli(args: list[str]) -> int:
     return main([*args, "--quiet"])

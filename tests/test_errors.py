@@ -14,18 +14,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 import tomli_w
+from conftest import PENDULUM_URDF
 
 from cdl_el import config
 from cdl_el.app.cli import main
 from cdl_el.world.planar_arm import PAPER_ARMS, planar_arm_urdf
-
-ONE_DOF_URDF = """<robot name="pendulum">
-  <link name="base"/>
-  <link name="rod"><inertial><origin xyz="0.25 0 0"/><mass value="1"/>
-    <inertia ixx="1e-4" ixy="0" ixz="0" iyy="0.02" iyz="0" izz="0.02"/></inertial></link>
-  <joint name="j" type="revolute"><parent link="base"/><child link="rod"/>
-    <axis xyz="0 -1 0"/><limit lower="-3" upper="3" effort="10" velocity="10"/></joint>
-</robot>"""
 
 MASSLESS_LINK_URDF = """<robot name="massless"><link name="base"/>
   <link name="l1"><inertial><mass value="1.0"/><origin xyz="0.5 0 0"/>
@@ -135,19 +128,19 @@ CASES: list[tuple[str, Callable[[Path, Path], list[str]], str]] = [
     ("urdf-no-joint", lambda t, r: ["--urdf", with_urdf(t, FIXED_ONLY_URDF), "--agents", "2"],
      "no movable joint"),
     # armar's armar6.urdf (PyPI) ships rpy="1.5707963, 1.3089969 1.5707963".
-    ("urdf-comma-in-vector", lambda t, r: ["--urdf", with_urdf(t, ONE_DOF_URDF.replace(
+    ("urdf-comma-in-vector", lambda t, r: ["--urdf", with_urdf(t, PENDULUM_URDF.replace(
         '<axis xyz="0 -1 0"/>', '<axis xyz="0, -1, 0"/>'))], 'write xyz="0 -1 0"'),
     ("urdf-revolute-without-limit", lambda t, r: ["--urdf", with_urdf(t, re.sub(
-        "<limit[^>]*>", "", ONE_DOF_URDF))], "is revolute but has no <limit>"),
+        "<limit[^>]*>", "", PENDULUM_URDF))], "is revolute but has no <limit>"),
     # Only urdfdom sees this one; its message, not Pinocchio's "not a valid URDF model".
-    ("urdf-unknown-joint-type", lambda t, r: ["--urdf", with_urdf(t, ONE_DOF_URDF.replace(
+    ("urdf-unknown-joint-type", lambda t, r: ["--urdf", with_urdf(t, PENDULUM_URDF.replace(
         'type="revolute"', 'type="revolving"'))], "no known type [revolving]"),
     ("urdf-massless-link", lambda t, r: ["--urdf", with_urdf(t, MASSLESS_LINK_URDF)],
      "mass matrix is singular"),
     ("dof-mismatch-agents", lambda t, r: [write_config(t, lambda c: c["robots"]["urdf"].__setitem__(
-        2, with_urdf(t, ONE_DOF_URDF)))], "same number of joints"),
+        2, with_urdf(t, PENDULUM_URDF)))], "same number of joints"),
     ("dof-mismatch-leader", lambda t, r: [write_config(t, lambda c: c["robots"].__setitem__(
-        "urdf", [with_urdf(t, ONE_DOF_URDF)] * 5))], "for robots with n = 1 joints"),
+        "urdf", [with_urdf(t, PENDULUM_URDF)] * 5))], "for robots with n = 1 joints"),
     # --- graph
     ("self-loop", lambda t, r: ["--set", "graph.edges=[[0,1,1.0],[1,1,1.0]]"], "self-loop"),
     ("unknown-node", lambda t, r: ["--set", "graph.edges=[[0,1,1.0],[1,9,1.0]]"],

@@ -8,6 +8,7 @@ import re
 import numpy as np
 import pinocchio as pin
 import pytest
+from conftest import PENDULUM_URDF
 
 from cdl_el import config
 from cdl_el.errors import RobotError
@@ -98,26 +99,18 @@ def test_floating_base_and_closed_chain_are_refused():
         load_urdf_text(loop, "l.urdf")
 
 
-PENDULUM = """<robot name="p"><link name="base"/>
-  <link name="rod"><inertial><origin xyz="0.25 0 0" rpy="0 0 0"/><mass value="1"/>
-    <inertia ixx="1e-4" ixy="0" ixz="0" iyy="0.02" iyz="0" izz="0.02"/></inertial></link>
-  <joint name="j" type="revolute"><parent link="base"/><child link="rod"/>
-    <axis xyz="0 -1 0"/><limit lower="-2" upper="2" effort="10" velocity="10"/></joint>
-</robot>"""
-
-
 @pytest.mark.parametrize(("broken", "phrase"), [
-    (PENDULUM.replace('rpy="0 0 0"', 'rpy="0, 0, 0"'), "link 'rod' has <origin rpy="),
-    (PENDULUM.replace('<axis xyz="0 -1 0"/>', '<axis xyz="0,-1,0"/>'), "joint 'j' has <axis"),
-    (PENDULUM.replace('izz="0.02"', 'izz="0.02,"'), "<inertia izz="),
-    (PENDULUM.replace('<limit lower="-2" upper="2" effort="10" velocity="10"/>', ""),
+    (PENDULUM_URDF.replace('rpy="0 0 0"', 'rpy="0, 0, 0"'), "link 'rod' has <origin rpy="),
+    (PENDULUM_URDF.replace('<axis xyz="0 -1 0"/>', '<axis xyz="0,-1,0"/>'), "joint 'j' has <axis"),
+    (PENDULUM_URDF.replace('izz="0.02"', 'izz="0.02,"'), "<inertia izz="),
+    (PENDULUM_URDF.replace('<limit lower="-2" upper="2" effort="10" velocity="10"/>', ""),
      "joint 'j' is revolute but has no <limit>"),
-    (PENDULUM.replace(' effort="10"', ""), "a <limit> without effort"),
+    (PENDULUM_URDF.replace(' effort="10"', ""), "a <limit> without effort"),
     # Pinocchio would load these without the link's inertial, raising nothing.
-    (PENDULUM.replace('<mass value="1"/>', '<mass value="1,"/>'), "<mass value="),
-    (PENDULUM.replace('<mass value="1"/>', '<mass value="1 "/>'), "<mass value="),
+    (PENDULUM_URDF.replace('<mass value="1"/>', '<mass value="1,"/>'), "<mass value="),
+    (PENDULUM_URDF.replace('<mass value="1"/>', '<mass value="1 "/>'), "<mass value="),
     # A <limit> given keeps its numbers in the fix (a velocity limit is not dropped).
-    (PENDULUM.replace(' effort="10"', ""), 'velocity="10"/>'),
+    (PENDULUM_URDF.replace(' effort="10"', ""), 'velocity="10"/>'),
 ])
 def test_a_urdf_slip_is_named_with_a_fix_that_loads(broken, phrase):
     """A number list written with commas (in a joint, or in an inertial, which Pinocchio
@@ -148,8 +141,8 @@ def test_an_inertial_urdfdom_cannot_read_is_refused_even_when_the_checks_pass():
            '<joint name="j2" type="continuous"><parent link="rod"/><child link="tip"/>'
            '<origin xyz="0.5 0 0"/><axis xyz="0 -1 0"/></joint></robot>')
     with pytest.raises(RobotError, match=r"could not read an <inertial> .*link 'tip'"):
-        load_urdf_text(PENDULUM.replace("</robot>", tip), "p.urdf")
-    fixed = load_urdf_text(PENDULUM.replace("</robot>", tip.replace("\t", " ")), "p.urdf")
+        load_urdf_text(PENDULUM_URDF.replace("</robot>", tip), "p.urdf")
+    fixed = load_urdf_text(PENDULUM_URDF.replace("</robot>", tip.replace("\t", " ")), "p.urdf")
     assert fixed.model.inertias[2].mass == 0.5
 
 
@@ -160,14 +153,14 @@ def test_a_slip_in_a_visual_does_not_refuse_the_arm(capfd):
     visual = ('<visual><geometry><mesh filename="rod.stl" scale="1 1 1 1"/></geometry>'
               '</visual></link>')
     capfd.readouterr()
-    robot = load_urdf_text(PENDULUM.replace("</inertial></link>", "</inertial>" + visual),
+    robot = load_urdf_text(PENDULUM_URDF.replace("</inertial></link>", "</inertial>" + visual),
                            "p.urdf")
     assert robot.dof == 1 and robot.model.inertias[1].mass == 1.0
     [note] = robot.parser_notes
     assert "Mesh scale was specified, but could not be parsed" in note
     assert note.endswith("(link 'rod', its visual)")
     assert capfd.readouterr().err == ""
-    assert load_urdf_text(PENDULUM, "p.urdf").parser_notes == ()
+    assert load_urdf_text(PENDULUM_URDF, "p.urdf").parser_notes == ()
 
 
 def test_what_urdfdom_reports_of_an_arm_it_loads_is_one_warning_of_the_run(tmp_path, capfd):
@@ -181,7 +174,7 @@ def test_what_urdfdom_reports_of_an_arm_it_loads_is_one_warning_of_the_run(tmp_p
                   '<child link="tip"/><origin xyz="0.5 0 0"/><axis xyz="0 -1 0"/></joint>'
                   '</robot>')
     urdf = tmp_path / "p.urdf"
-    urdf.write_text(PENDULUM.replace("</robot>", point_mass))
+    urdf.write_text(PENDULUM_URDF.replace("</robot>", point_mass))
     out = tmp_path / "run"
     capfd.readouterr()
     assert main(["--urdf", str(urdf), "--agents", "2", "--duration", "0.5", "--out",
@@ -201,12 +194,12 @@ def test_what_urdfdom_does_not_read_is_not_refused_and_a_decimal_comma_gets_no_g
     "0,5 1" may be a decimal comma, so the error names it without guessing a value."""
     fixed = """<link name="cap"/><joint name="fix" type="fixed"><parent link="rod"/>
       <child link="cap"/><axis xyz="1,0,0"/></joint></robot>"""
-    assert load_urdf_text(PENDULUM.replace("</robot>", fixed), "p.urdf").dof == 1
-    second = PENDULUM.replace('<axis xyz="0 -1 0"/>',
+    assert load_urdf_text(PENDULUM_URDF.replace("</robot>", fixed), "p.urdf").dof == 1
+    second = PENDULUM_URDF.replace('<axis xyz="0 -1 0"/>',
                               '<origin xyz="0 0 0"/><origin xyz="1,2,3"/><axis xyz="0 -1 0"/>')
     assert load_urdf_text(second, "p.urdf").dof == 1
     with pytest.raises(RobotError, match=r"which is not 3 numbers separated by spaces$"):
-        load_urdf_text(PENDULUM.replace('<axis xyz="0 -1 0"/>', '<axis xyz="0,5 -1 0"/>'),
+        load_urdf_text(PENDULUM_URDF.replace('<axis xyz="0 -1 0"/>', '<axis xyz="0,5 -1 0"/>'),
                        "p.urdf")
 
 
@@ -216,7 +209,7 @@ def test_urdfdom_refusal_is_its_own_message_not_a_visual_slip_before_it(capfd):
     terminal at file-descriptor level."""
     visual = ('<visual><geometry><mesh filename="rod.stl" scale="1 1 1 1"/></geometry>'
               '</visual></link>')
-    broken = PENDULUM.replace("</inertial></link>", "</inertial>" + visual).replace(
+    broken = PENDULUM_URDF.replace("</inertial></link>", "</inertial>" + visual).replace(
         'type="revolute"', 'type="revolving"')
     capfd.readouterr()
     with pytest.raises(RobotError, match=re.escape("no known type [revolving]")):
@@ -231,7 +224,7 @@ def test_a_locked_joint_needs_no_limit():
       <inertia ixx="1e-5" ixy="0" ixz="0" iyy="1e-5" iyz="0" izz="1e-5"/></inertial></link>
       <joint name="finger_joint" type="revolute"><parent link="rod"/><child link="tip"/>
       <origin xyz="0.5 0 0"/><axis xyz="0 0 1"/></joint></robot>"""
-    robot = load_urdf_text(PENDULUM.replace("</robot>", finger), "p.urdf")
+    robot = load_urdf_text(PENDULUM_URDF.replace("</robot>", finger), "p.urdf")
     assert robot.dof == 1 and "finger_joint" in robot.locked
 
 
