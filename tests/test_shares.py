@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import itertools
+import os
+import sys
 
 import numpy as np
 import pytest
@@ -135,6 +137,8 @@ def test_split_sizes_and_the_environment_override(monkeypatch):
     assert shares.available_processes() >= 1
 
 
+@pytest.mark.skipif(sys.platform == "darwin" or not hasattr(os, "fork"),
+                    reason="always one process where forking is unsafe: nothing to limit")
 def test_a_process_limit_is_the_calling_threads_alone(monkeypatch):
     """processes_limited(1) bounds available_processes() in its thread for its block only:
     thread A enters, thread B enters, A leaves, and B (a second case on the same Dask
@@ -356,20 +360,31 @@ def test_records_and_weights_come_through_shared_memory_not_the_pipe(monkeypatch
     assert _largest_difference(_run(scn, 1), two) == 0.0
 
 
-def test_a_process_killed_without_a_result_is_an_error_naming_its_agents():
+@pytest.mark.parametrize("when", ["integrating", "after writing its records"])
+def test_a_process_killed_without_a_result_is_an_error_naming_its_agents(when, monkeypatch):
     """The other process killed (SIGKILL, as the kernel's out-of-memory killer does) 1 s
-    into a 3 s run: the caller raises, naming that process's agents and the wait status,
-    instead of reading what it never wrote."""
+    into a 3 s run, or once it has written its records and weights into the shared memory
+    but before its outcome went through the pipe: the caller raises, naming that process's
+    agents and the wait status, instead of taking records from memory nobody finished."""
     import os
     import signal
 
     parent = os.getpid()
+    timeline = []
+    if when == "integrating":
+        def die_in_the_child() -> None:
+            if os.getpid() != parent:
+                os.kill(os.getpid(), signal.SIGKILL)
 
-    def die_in_the_child() -> None:
-        if os.getpid() != parent:
-            os.kill(os.getpid(), signal.SIGKILL)
+        timeline = [(1000, die_in_the_child)]
+    else:
+        write = shares._SharedPart.write
 
+        def write_then_die(self, res, share):
+            write(self, res, share)
+            os.kill(os.getpid(), signal.SIGKILL)  # (only the child writes)
+
+        monkeypatch.setattr(shares._SharedPart, "write", write_then_die)
     scn = paper_scenario(3.0)
     with pytest.raises(RuntimeError, match=r"agents 3-5 ended without a result .*killed"):
-        scn.closed_loop().run(3.0, 1e-3, 10, None, 1e3, timeline=[(1000, die_in_the_child)],
-                              processes=2)
+        scn.closed_loop().run(3.0, 1e-3, 10, None, 1e3, timeline=timeline, processes=2)

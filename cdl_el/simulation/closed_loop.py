@@ -43,7 +43,8 @@ from cdl_el.world.plant import Plant
 
 def steps_and_records(duration: float, dt: float, record_every: int) -> tuple[int, int]:
     """The RK4 steps of a run of ``duration`` seconds at step ``dt`` [s], and the records
-    it keeps, one every ``record_every`` steps from t = 0 on (both ends included)."""
+    it keeps: one at every ``record_every``-th step from step 0 up to the last step (the
+    run's end is a record when ``record_every`` divides the steps)."""
     steps = int(round(duration / dt))
     return steps, steps // record_every + 1
 

@@ -13,11 +13,15 @@ memory it shares with the parent (:class:`_SharedPart`) and sends the rest of it
 
 The parent integrates the first share itself, reports progress and polls ``should_stop``.
 A stop, a divergence or a failure in any process goes through a shared page
-(:class:`_Coordination`): every process then stops at the same record, so the result (records
-and weights alike) is the one of one process stopped there. Children are forked (the scenario,
-the compiled kernels and the loaded models come along), ignore SIGINT and SIGTERM (the parent
-decides) and stop when the parent goes away; where processes cannot be forked (Windows) or
-forking is unsafe (macOS), a run stays in one process.
+(:class:`_Coordination`): every process then stops at the same record, so the result of a
+stop (records and weights alike) is the one of one process stopped there. After a
+divergence the records are one process's too, but a process that had already passed the
+diverging step when it learnt of it ends at its next record: its agents' final weights are
+from there (a diverged run's weights are not a model; its records are what it computed).
+Children are forked (the scenario, the compiled kernels and the loaded models come along),
+ignore SIGINT and SIGTERM (the parent decides) and stop when the parent goes away; where
+processes cannot be forked (Windows) or forking is unsafe (macOS), a run stays in one
+process.
 """
 
 from __future__ import annotations
@@ -46,7 +50,8 @@ if TYPE_CHECKING:
 
 
 #: The limit :func:`processes_limited` puts on :func:`available_processes`, in the calling
-#: thread only (a new thread starts without it).
+#: context only (a ``threading.Thread`` starts without it; ``contextvars.copy_context`` and
+#: ``asyncio.to_thread`` carry it over).
 _PROCESS_LIMIT: contextvars.ContextVar[int | None] = contextvars.ContextVar(
     "cdl_el_process_limit", default=None)
 
@@ -56,9 +61,9 @@ def processes_limited(limit: int):
     """:func:`available_processes` at most ``limit`` in this thread for the block: a
     study's case runs under ``processes_limited(1)``, as its worker already takes a core
     and a process with Dask's threads must not fork. Unlike setting ``CDL_EL_PROCESSES``
-    for the block, it is the calling thread's alone: cases on several threads of one Dask
-    worker cannot end each other's limit (the variable is process-wide). Nested, the
-    smaller limit holds."""
+    for the block, it is the calling thread's (context's) alone: cases on several threads
+    of one Dask worker cannot end each other's limit (the variable is process-wide).
+    Nested, the smaller limit holds."""
     if int(limit) != limit or limit < 1:
         raise ValueError(f"a process limit is a positive integer, got {limit!r}")
     outer = _PROCESS_LIMIT.get()
@@ -218,11 +223,12 @@ class _SharedPart:
     its share's records and weights into it, the parent copies them from there into the
     run's arrays.
 
-    Pickled through the pipe, 1000 agents' 160 MB of records took 0.3-0.9 s after the
-    last share was integrated (pickling, the pipe's 64 kB at a time, unpickling, each a
-    copy). Here the child writes them once, while the parent may still be integrating,
-    and the parent reads them in place. Layout: each of ``kn.RECORDED_SIGNALS`` as
-    (records, agents, n), then ``W_final`` and ``W_bar`` as (agents, P, n), float64.
+    Pickled through the pipe, the other share's records of 1000 agents over 20 s (160 MB)
+    took 0.3-0.9 s after the last share was integrated (pickling, the pipe's 64 kB at a
+    time, unpickling, each a copy). Here the child writes them once, while the parent may
+    still be integrating, and the parent reads them in place. Layout: each of
+    ``kn.RECORDED_SIGNALS`` as (records, agents, n), then ``W_final`` and ``W_bar`` as
+    (agents, P, n), float64.
     """
 
     ARRAYS = (*kn.RECORDED_SIGNALS, "W_final", "W_bar")
@@ -338,8 +344,9 @@ def run_in_shares(loop: ClosedLoop, arguments: dict[str, Any], processes: int,
             parts.append((share, shared.read(result)))
             reading += time.perf_counter() - loading
             finished.append(result["finished"])
-        # Until the last share was integrated, and its reading back: ``idle``'s own work
-        # (the next step's, e.g. a figure) is not the simulation's.
+        # Until the last share was integrated, and its reading back (with the copies of
+        # the shares into the result, below): ``idle``'s own work (the next step's, e.g. a
+        # figure) is not the simulation's.
         wall = max(finished) - started + reading
     finally:
         for pid, read, _, _ in children:  # the parent failed: the children must not outlive it
@@ -349,7 +356,10 @@ def run_in_shares(loop: ClosedLoop, arguments: dict[str, Any], processes: int,
                 os.waitpid(pid, 0)
             with contextlib.suppress(OSError):
                 os.close(read)
-    return _assemble(own, parts, wall)
+    assembling = time.perf_counter()
+    result = _assemble(own, parts)
+    result.wall_time = wall + (time.perf_counter() - assembling)
+    return result
 
 
 def _child(loop: ClosedLoop, arguments: dict[str, Any], share: tuple[int, int], me: int,
@@ -398,7 +408,7 @@ def _outcome(res: SimulationResult) -> dict:
             "records_kept": len(res.t), "window_samples": res.window_samples}
 
 
-def _assemble(own: SimulationResult, parts: list, wall: float) -> SimulationResult:
+def _assemble(own: SimulationResult, parts: list) -> SimulationResult:
     """One result from the shares' parts, cut to the records every process has: ``own``
     (the caller's result, its share's arrays in place) with the arrays of the other parts
     (:meth:`_SharedPart.read`) copied in."""
@@ -430,6 +440,5 @@ def _assemble(own: SimulationResult, parts: list, wall: float) -> SimulationResu
     own.chi_error, own.A_error = own.chi_error[:keep], own.A_error[:keep]
     own.status, own.message = status, message
     own.steps = min(p["steps"] for _, p in parts)
-    own.wall_time = wall
     own.extra["processes"] = len(parts)
     return own
