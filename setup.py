@@ -4,8 +4,10 @@ metadata is in pyproject.toml)."""
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
+from pathlib import Path
 
 from setuptools import setup
 from setuptools.command.build_py import build_py
@@ -28,6 +30,42 @@ class BuildPyWithKernels(build_py):
         except (OSError, subprocess.SubprocessError) as exc:
             print(f"cdl-el: kernels not precompiled ({exc}); they compile on first use",
                   file=sys.stderr)
+            return
+        self._warm_the_source_tree()
+
+    def _warm_the_source_tree(self) -> None:
+        """The compiled kernels copied into the source tree's ``__pycache__`` folders too.
+
+        ``python -m pytest`` in a checkout imports the package from the checkout, not from
+        where it was installed, and each test worker would compile every kernel again
+        (about 20 s of both cores at the suite's start). numba keys each cache by the
+        contents of its source file and the learner's stamp by those of the learner's
+        sources (cdl_el/learner/cache.py), so the copies load only while the sources are
+        the ones built here; an edit makes them stale as usual. Best effort: a read-only
+        tree keeps compiling on first use.
+        """
+        built = Path(self.build_lib) / "cdl_el"
+        source = Path(__file__).resolve().parent / "cdl_el"
+        if not source.is_dir() or source.resolve() == built.resolve():
+            return
+        try:
+            for folder in built.rglob("__pycache__"):
+                target = source / folder.relative_to(built)
+                if not target.parent.is_dir():  # (not a module folder of the checkout)
+                    continue
+                target.mkdir(exist_ok=True)
+                # The folder's caches mirrored, not merged: one the build did not make (a
+                # signature compiled later, maybe from older inlined code) would otherwise
+                # pass for current under the copied stamp. The stamp last.
+                for old in [*target.glob("*.nbi"), *target.glob("*.nbc"),
+                            *target.glob("cdl_el_learner.stamp")]:
+                    old.unlink()
+                files = sorted([*folder.glob("*.nbc"), *folder.glob("*.nbi")],
+                               key=lambda f: f.suffix == ".nbi")  # data before indices
+                for cached in [*files, *folder.glob("cdl_el_learner.stamp")]:
+                    shutil.copy2(cached, target / cached.name)
+        except OSError as exc:
+            print(f"cdl-el: kernels not copied into the source tree ({exc})", file=sys.stderr)
 
 
 setup(cmdclass={"build_py": BuildPyWithKernels})
