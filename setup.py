@@ -49,23 +49,29 @@ class BuildPyWithKernels(build_py):
         if not source.is_dir() or source.resolve() == built.resolve():
             return
         try:
-            for folder in built.rglob("__pycache__"):
-                target = source / folder.relative_to(built)
-                if not target.parent.is_dir():  # (not a module folder of the checkout)
-                    continue
-                target.mkdir(exist_ok=True)
-                # The folder's caches mirrored, not merged: one the build did not make (a
-                # signature compiled later, maybe from older inlined code) would otherwise
-                # pass for current under the copied stamp. The stamp last.
-                for old in [*target.glob("*.nbi"), *target.glob("*.nbc"),
-                            *target.glob("cdl_el_learner.stamp")]:
-                    old.unlink()
-                files = sorted([*folder.glob("*.nbc"), *folder.glob("*.nbi")],
-                               key=lambda f: f.suffix == ".nbi")  # data before indices
-                for cached in [*files, *folder.glob("cdl_el_learner.stamp")]:
-                    shutil.copy2(cached, target / cached.name)
+            mirror_kernel_caches(built, source)
         except OSError as exc:
             print(f"cdl-el: kernels not copied into the source tree ({exc})", file=sys.stderr)
+
+
+def mirror_kernel_caches(built: Path, source: Path) -> None:
+    """Every ``__pycache__`` folder of the package ``built`` that has a module folder in
+    ``source``: its numba caches (``*.nbi``, ``*.nbc``) and the learner's stamp copied
+    there, in place of those it had. Mirrored, not merged: a cache the build did not make
+    (a signature compiled later, maybe from older inlined code) would otherwise pass for
+    current under the copied stamp. Data files first, then indices, the stamp last."""
+    for folder in built.rglob("__pycache__"):
+        target = source / folder.relative_to(built)
+        if not target.parent.is_dir():
+            continue
+        target.mkdir(exist_ok=True)
+        for old in [*target.glob("*.nbi"), *target.glob("*.nbc"),
+                    *target.glob("cdl_el_learner.stamp")]:
+            old.unlink()
+        files = sorted([*folder.glob("*.nbc"), *folder.glob("*.nbi")],
+                       key=lambda f: f.suffix == ".nbi")
+        for cached in [*files, *folder.glob("cdl_el_learner.stamp")]:
+            shutil.copy2(cached, target / cached.name)
 
 
 setup(cmdclass={"build_py": BuildPyWithKernels})

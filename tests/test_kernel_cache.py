@@ -112,3 +112,37 @@ def test_edit_to_an_inlined_function_takes_effect(precompiled_copy):
     assert compiled > 1.0 and simulated < 0.5 < compiled
     _, _, loaded, _ = _run(copy)
     assert loaded < 1.0
+
+
+def test_the_build_mirrors_its_caches_into_the_source_tree(tmp_path, monkeypatch):
+    """setup.py's copy of the build's kernels into a checkout (for ``python -m pytest``
+    there): each ``__pycache__`` of a module folder the checkout has gets the build's
+    ``.nbi``/``.nbc`` files and the learner's stamp, and loses the caches the build did not
+    make (a later signature, maybe from older inlined code, would pass for current under
+    the new stamp); ``.pyc`` files are left alone, folders the checkout lacks are skipped."""
+    import runpy
+
+    import setuptools
+
+    monkeypatch.setattr(setuptools, "setup", lambda **kwargs: None)
+    mirror = runpy.run_path(str(REPO / "setup.py"))["mirror_kernel_caches"]
+    built, source = tmp_path / "build" / "cdl_el", tmp_path / "checkout" / "cdl_el"
+    files = {"learner/__pycache__/kernels.stage_kernel-606.py311.nbi": "index",
+             "learner/__pycache__/kernels.stage_kernel-606.py311.1.nbc": "data",
+             "learner/__pycache__/cdl_el_learner.stamp": "new stamp",
+             "world/__pycache__/environment_kernels.applied_torque-145.py311.nbi": "env",
+             "gone/__pycache__/x.f-1.py311.nbi": "a module the checkout does not have"}
+    for name, text in files.items():
+        (built / name).parent.mkdir(parents=True, exist_ok=True)
+        (built / name).write_text(text)
+    stale = {"learner/__pycache__/kernels._record-427.py311.2.nbc": "older",
+             "learner/__pycache__/cdl_el_learner.stamp": "old stamp",
+             "learner/__pycache__/kernels.cpython-311.pyc": "bytecode"}
+    for name, text in stale.items():
+        (source / name).parent.mkdir(parents=True, exist_ok=True)
+        (source / name).write_text(text)
+    (source / "world").mkdir()
+    mirror(built, source)
+    got = {str(p.relative_to(source)): p.read_text() for p in source.rglob("*") if p.is_file()}
+    assert got == {**{k: v for k, v in files.items() if not k.startswith("gone")},
+                   "learner/__pycache__/kernels.cpython-311.pyc": "bytecode"}
