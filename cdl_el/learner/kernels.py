@@ -400,27 +400,36 @@ def rk4_weight_coefficients(h: float, lam: float) -> NDArray:
 
 
 @njit(cache=True)
-def _first_bad_agent(x, N, n, P, active, bound) -> int:
+def _first_bad_agent(x, N, n, P, active, bound, own_lo, own_hi) -> int:
     """The first agent (1-based) whose state is non-finite or has |q|, |q'| > bound; 0 if
-    none. Only the ``active`` weight slots of each agent are read: the others are 0."""
+    none. Layer 1 (chihat, Ahat) of every agent; the arm and the weights of agents
+    own_lo..own_hi-1 only, the ones this workspace integrates (another process's arms stand
+    still here, with zero weights). Only the ``active`` weight slots of each agent are read:
+    the others are 0."""
     odq, och, oA, oW = state_offsets(N, n)
     m = 2 * n
     for i in range(N):
-        for a in range(n):
-            for v in (x[i * n + a], x[odq + i * n + a]):
-                if not abs(v) <= bound:  # also catches NaN
-                    return i + 1
         for k in range(och + i * m, och + (i + 1) * m):
             if not np.isfinite(x[k]):
                 return i + 1
         for k in range(oA + i * m * m, oA + (i + 1) * m * m):
             if not np.isfinite(x[k]):
                 return i + 1
+        if i < own_lo or i >= own_hi:
+            continue
+        for a in range(n):
+            for v in (x[i * n + a], x[odq + i * n + a]):
+                if not abs(v) <= bound:  # also catches NaN
+                    return i + 1
+        # Without an exit inside, the loop over the weights vectorises (a run of 1000
+        # agents reads 4 MB of them at every record).
+        finite = True
         for j in range(n):
             row = oW + (i * n + j) * P
             for k in range(row, row + active[i]):
-                if not np.isfinite(x[k]):
-                    return i + 1
+                finite &= np.isfinite(x[k])
+        if not finite:
+            return i + 1
     return 0
 
 
@@ -440,7 +449,10 @@ def _record(fw, iw, step) -> bool:
     # checks, norms and window sums read the active ones only (a trajectory network's
     # Pmax slots may be mostly empty).
     active = _i(iw, J_ACT)
-    bad = _first_bad_agent(x, N, n, P, active, par[P_BOUND])
+    # The arms' signals of the agents this workspace integrates; another process's arms
+    # (standing still here) are recorded by that process. Layer 1's errors of every agent.
+    own_lo, own_hi = iw[I_OWN_LO], iw[I_OWN_HI]
+    bad = _first_bad_agent(x, N, n, P, active, par[P_BOUND], own_lo, own_hi)
     if bad:
         iw[I_BAD_AGENT] = bad
         return False
@@ -478,10 +490,10 @@ def _record(fw, iw, step) -> bool:
     lo = kr * size
     for dst_id, src_id in ((F_RQ, F_X), (F_RTAU, F_TAU), (F_RE, F_E), (F_RR, F_R), (F_RH, F_Y)):
         dst, s_ = _f(fw, iw, dst_id), _f(fw, iw, src_id)
-        for k in range(size):
+        for k in range(own_lo * n, own_hi * n):
             dst[lo + k] = s_[k]
     rdq = _f(fw, iw, F_RDQ)
-    for k in range(size):
+    for k in range(own_lo * n, own_hi * n):
         rdq[lo + k] = x[size + k]
     rdqr = _at(fw, iw[I_FOFF + F_RDQR] + lo, (N, n))
     rddqr = _at(fw, iw[I_FOFF + F_RDDQR] + lo, (N, n))
@@ -490,19 +502,32 @@ def _record(fw, iw, step) -> bool:
     rchi = _at(fw, iw[I_FOFF + F_RCHI] + kr * N, (N,))
     rA = _at(fw, iw[I_FOFF + F_RA] + kr * N, (N,))
     for i in range(N):
-        for j in range(n):
-            if iw[I_XHAT2] != 0:
-                v, dv = chihat[i, n + j], dxhat[i, n + j]
-            else:
-                v, dv = dxhat[i, j], d2xhat[i, j]
-            rdqr[i, j] = v - lam * e[i, j]
-            # qr'' = d/dt(v) - lambda e', with e' = q' - d/dt xhat_i1 in both variants.
-            rddqr[i, j] = dv - lam * (dq[i, j] - dxhat[i, j])
-            rxh[i, j] = chihat[i, j]
-            s = 0.0
-            for p in range(active[i]):
-                s += W[i, j, p] * W[i, j, p]
-            rwn[i, j] = np.sqrt(s)
+        if own_lo <= i < own_hi:
+            for j in range(n):
+                if iw[I_XHAT2] != 0:
+                    v, dv = chihat[i, n + j], dxhat[i, n + j]
+                else:
+                    v, dv = dxhat[i, j], d2xhat[i, j]
+                rdqr[i, j] = v - lam * e[i, j]
+                # qr'' = d/dt(v) - lambda e', with e' = q' - d/dt xhat_i1 in both variants.
+                rddqr[i, j] = dv - lam * (dq[i, j] - dxhat[i, j])
+                rxh[i, j] = chihat[i, j]
+            # |What_ij|, two joints per pass: each joint's sum runs over p in order (the
+            # same rounding as one joint at a time), the two side by side, so that an
+            # addition need not wait for the previous one of its own joint.
+            for j in range(0, n - 1, 2):
+                s0 = 0.0
+                s1 = 0.0
+                for p in range(active[i]):
+                    w0, w1 = W[i, j, p], W[i, j + 1, p]
+                    s0 += w0 * w0
+                    s1 += w1 * w1
+                rwn[i, j], rwn[i, j + 1] = np.sqrt(s0), np.sqrt(s1)
+            if n % 2:
+                s = 0.0
+                for p in range(active[i]):
+                    s += W[i, n - 1, p] * W[i, n - 1, p]
+                rwn[i, n - 1] = np.sqrt(s)
         s = 0.0
         for a in range(m):
             s += (chihat[i, a] - chi0[a]) ** 2
@@ -515,7 +540,7 @@ def _record(fw, iw, step) -> bool:
     t = step * par[P_H]
     if par[P_WIN_LO] - 1e-9 <= t <= par[P_WIN_HI] + 1e-9:
         W_sum = _f(fw, iw, F_WSUM)
-        for i in range(N):
+        for i in range(own_lo, own_hi):
             for j in range(n):
                 row = (i * n + j) * P
                 for p in range(row, row + active[i]):
