@@ -279,3 +279,33 @@ def test_grouped_merged_models_equal_per_agent_aba():
         np.testing.assert_allclose(H[i], expected, atol=1e-10)
 
 
+
+
+@pytest.mark.parametrize("dof", [1, 2, 3])
+@pytest.mark.parametrize("processes", [1, 2])
+def test_recorded_weight_norm_is_the_norm_of_the_weights(dof, processes, tmp_path):
+    """W_norm[k, i, j] = |What_ij| at record k: at the last record (the run's end, as the
+    steps are a multiple of the record interval) it equals the norm of each agent's final
+    weights per joint (NumPy, to 1e-12 relative), for an odd and an even number of joints
+    (the record sums two joints side by side), in one process and in two (each records
+    its own arms)."""
+    from conftest import PENDULUM_URDF
+
+    from cdl_el import api
+    from cdl_el.world.planar_arm import planar_chain_urdf
+
+    if dof == 2:
+        scn = paper(2.0)
+    else:
+        urdf = tmp_path / "arm.urdf"
+        urdf.write_text(PENDULUM_URDF if dof == 1 else planar_chain_urdf(
+            [(2.0, 0.4, 0.03), (1.2, 0.35, 0.015), (0.6, 0.25, 0.005)], "planar3"))
+        scn = api.prepare(api.RunOptions(urdf=urdf, agents=3, duration=2.0, figures=False))
+    sim = scn.config["simulation"]
+    steps = int(round(2.0 / sim["dt"]))
+    assert steps % scn.record_every == 0
+    res = scn.closed_loop().run(2.0, sim["dt"], scn.record_every, processes=processes)
+    assert res.extra.get("processes", 1) == processes and res.W_norm.shape[2] == dof
+    expected = np.sqrt((res.W_final ** 2).sum(axis=1))  # (N, n)
+    assert expected.min() > 0  # the weights moved
+    np.testing.assert_allclose(res.W_norm[-1], expected, rtol=1e-12, atol=0)
