@@ -23,6 +23,8 @@ class BuildPyWithKernels(build_py):
         super().run()
         if os.environ.get("CDL_EL_NO_PRECOMPILE"):
             return
+        copy_modification_times(Path(__file__).resolve().parent / "cdl_el",
+                                Path(self.build_lib) / "cdl_el")
         env = {**os.environ, "PYTHONPATH": os.path.abspath(self.build_lib)}
         try:
             subprocess.run([sys.executable, "-m", "cdl_el.precompile"], cwd=self.build_lib,
@@ -38,15 +40,17 @@ class BuildPyWithKernels(build_py):
 
         ``python -m pytest`` in a checkout imports the package from the checkout, not from
         where it was installed, and each test worker would compile every kernel again
-        (about 20 s of both cores at the suite's start). numba keys each cache by the
-        contents of its source file and the learner's stamp by those of the learner's
-        sources (cdl_el/learner/cache.py), so the copies load only while the sources are
-        the ones built here; an edit makes them stale as usual. Best effort: a read-only
-        tree keeps compiling on first use.
+        (about 20 s of both cores at the suite's start). numba keys each cache by its
+        source file (its contents from numba 0.68 on, its modification time and size
+        before: :func:`copy_modification_times` makes the built sources' times the
+        checkout's), and the learner's stamp by the contents of the learner's sources
+        (cdl_el/learner/cache.py), so the copies load only while the sources are the ones
+        built here; an edit makes them stale as usual. Best effort: a read-only tree keeps
+        compiling on first use.
         """
         built = Path(self.build_lib) / "cdl_el"
         source = Path(__file__).resolve().parent / "cdl_el"
-        if not source.is_dir() or source.resolve() == built.resolve():
+        if not source.is_dir() or not built.is_dir() or source.resolve() == built.resolve():
             return
         try:
             mirror_kernel_caches(built, source)
@@ -54,24 +58,46 @@ class BuildPyWithKernels(build_py):
             print(f"cdl-el: kernels not copied into the source tree ({exc})", file=sys.stderr)
 
 
+def copy_modification_times(source: Path, built: Path) -> None:
+    """Give each ``.py`` file under ``built`` the modification time (to the nanosecond) of
+    the same file under ``source``, where that has the same contents: distutils' copy keeps
+    whole seconds only, and numba before 0.68 stamps its caches with the source's time and
+    size, so caches compiled in ``built`` would never load in ``source``."""
+    for path in built.rglob("*.py"):
+        original = source / path.relative_to(built)
+        try:
+            if original.read_bytes() == path.read_bytes():
+                stat = original.stat()
+                os.utime(path, ns=(stat.st_atime_ns, stat.st_mtime_ns))
+        except OSError:
+            continue
+
+
 def mirror_kernel_caches(built: Path, source: Path) -> None:
     """Every ``__pycache__`` folder of the package ``built`` that has a module folder in
     ``source``: its numba caches (``*.nbi``, ``*.nbc``) and the learner's stamp copied
     there, in place of those it had. Mirrored, not merged: a cache the build did not make
     (a signature compiled later, maybe from older inlined code) would otherwise pass for
-    current under the copied stamp. Data files first, then indices, the stamp last."""
+    current under the copied stamp. Each file is written under a temporary name and moved
+    into place (a process loading a kernel meanwhile reads the old file or the new one,
+    never half of one): data files first, then indices, the stamp last."""
     for folder in built.rglob("__pycache__"):
         target = source / folder.relative_to(built)
         if not target.parent.is_dir():
             continue
         target.mkdir(exist_ok=True)
-        for old in [*target.glob("*.nbi"), *target.glob("*.nbc"),
-                    *target.glob("cdl_el_learner.stamp")]:
-            old.unlink()
         files = sorted([*folder.glob("*.nbc"), *folder.glob("*.nbi")],
                        key=lambda f: f.suffix == ".nbi")
-        for cached in [*files, *folder.glob("cdl_el_learner.stamp")]:
-            shutil.copy2(cached, target / cached.name)
+        files += list(folder.glob("cdl_el_learner.stamp"))
+        names = {f.name for f in files}
+        for old in [*target.glob("*.nbi"), *target.glob("*.nbc"),
+                    *target.glob("cdl_el_learner.stamp")]:
+            if old.name not in names:
+                old.unlink()
+        for cached in files:
+            partial = target / f".{cached.name}.{os.getpid()}.tmp"
+            shutil.copy2(cached, partial)
+            os.replace(partial, target / cached.name)
 
 
 setup(cmdclass={"build_py": BuildPyWithKernels})

@@ -146,3 +146,30 @@ def test_the_build_mirrors_its_caches_into_the_source_tree(tmp_path, monkeypatch
     got = {str(p.relative_to(source)): p.read_text() for p in source.rglob("*") if p.is_file()}
     assert got == {**{k: v for k, v in files.items() if not k.startswith("gone")},
                    "learner/__pycache__/kernels.cpython-311.pyc": "bytecode"}
+
+
+def test_the_build_gives_its_sources_the_checkouts_modification_times(tmp_path, monkeypatch):
+    """distutils copies a source into the build with whole seconds of its modification
+    time; numba before 0.68 stamps a cache with that time and size, so setup.py gives each
+    built source the checkout's time to the nanosecond, where the contents are the same
+    (an edited one keeps its own)."""
+    import os
+    import runpy
+
+    import setuptools
+
+    monkeypatch.setattr(setuptools, "setup", lambda **kwargs: None)
+    copy_times = runpy.run_path(str(REPO / "setup.py"))["copy_modification_times"]
+    source, built = tmp_path / "checkout" / "cdl_el", tmp_path / "build" / "cdl_el"
+    for folder in (source / "learner", built / "learner"):
+        folder.mkdir(parents=True)
+    for name, text in (("kernels.py", "same"), ("rbf.py", "checkout")):
+        (source / "learner" / name).write_text(text)
+        os.utime(source / "learner" / name, ns=(1_797_579_999_123_456_789,) * 2)
+    (built / "learner" / "kernels.py").write_text("same")
+    (built / "learner" / "rbf.py").write_text("edited since")
+    for name in ("kernels.py", "rbf.py"):
+        os.utime(built / "learner" / name, (1_797_579_999, 1_797_579_999))  # whole seconds
+    copy_times(source, built)
+    assert (built / "learner" / "kernels.py").stat().st_mtime_ns == 1_797_579_999_123_456_789
+    assert (built / "learner" / "rbf.py").stat().st_mtime_ns == 1_797_579_999_000_000_000

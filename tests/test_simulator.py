@@ -282,13 +282,16 @@ def test_grouped_merged_models_equal_per_agent_aba():
 
 
 @pytest.mark.parametrize("dof", [1, 2, 3])
-@pytest.mark.parametrize("processes", [1, 2])
+@pytest.mark.parametrize("processes", [1, pytest.param(2, marks=pytest.mark.skipif(
+    not hasattr(__import__("os"), "fork"), reason="a run in two processes needs fork"))])
 def test_recorded_weight_norm_is_the_norm_of_the_weights(dof, processes, tmp_path):
     """W_norm[k, i, j] = |What_ij| at record k: at the last record (the run's end, as the
-    steps are a multiple of the record interval) it equals the norm of each agent's final
-    weights per joint (NumPy, to 1e-12 relative), for an odd and an even number of joints
-    (the record sums two joints side by side), in one process and in two (each records
-    its own arms)."""
+    steps are a multiple of the record interval) it is, bit for bit, the square root of
+    the sum of each agent's final weights squared per joint, added in neuron order, for an
+    odd and an even number of joints (the record sums two joints side by side), in one
+    process and in two (each records its own arms)."""
+    import math
+
     from conftest import PENDULUM_URDF
 
     from cdl_el import api
@@ -306,6 +309,12 @@ def test_recorded_weight_norm_is_the_norm_of_the_weights(dof, processes, tmp_pat
     assert steps % scn.record_every == 0
     res = scn.closed_loop().run(2.0, sim["dt"], scn.record_every, processes=processes)
     assert res.extra.get("processes", 1) == processes and res.W_norm.shape[2] == dof
-    expected = np.sqrt((res.W_final ** 2).sum(axis=1))  # (N, n)
+    expected = np.zeros((scn.N, dof))
+    for i in range(scn.N):
+        for j in range(dof):
+            total = 0.0
+            for w in res.W_final[i, : res.extra["active"][i], j].tolist():
+                total += w * w
+            expected[i, j] = math.sqrt(total)
     assert expected.min() > 0  # the weights moved
-    np.testing.assert_allclose(res.W_norm[-1], expected, rtol=1e-12, atol=0)
+    np.testing.assert_array_equal(res.W_norm[-1], expected)
