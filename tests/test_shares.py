@@ -388,3 +388,19 @@ def test_a_process_killed_without_a_result_is_an_error_naming_its_agents(when, m
     scn = paper_scenario(3.0)
     with pytest.raises(RuntimeError, match=r"agents 3-5 ended without a result .*killed"):
         scn.closed_loop().run(3.0, 1e-3, 10, None, 1e3, timeline=timeline, processes=2)
+
+
+def test_a_state_diverged_from_the_start_is_one_processs_result():
+    """Agent 4 (in the other process's share) starts beyond the divergence bound: the run
+    is "diverged" at t = 0 naming agent 4, with the records and every agent's final weights
+    of one process (split, the caller's share would have run on until it heard of it)."""
+    scn = paper_scenario(2.0)
+    results = []
+    for processes in (1, 2):
+        loop = scn.closed_loop()
+        loop._view(loop.x0, 0)[3, 0] = 2.0e3
+        results.append(loop.run(2.0, 1e-3, 10, None, 1e3, processes=processes))
+    one, two = results
+    assert one.status == two.status == "diverged" and "agent 4" in two.message
+    assert two.message == one.message and two.steps == one.steps == 0
+    assert np.array_equal(two.W_final, one.W_final) and len(two.t) == len(one.t)
