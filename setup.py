@@ -73,6 +73,11 @@ def copy_modification_times(source: Path, built: Path) -> None:
             continue
 
 
+#: The files of numba's cache and the learner's stamp (cdl_el/learner/cache.py), in the
+#: order they are put in place: data files, then the indices that name them, the stamp last.
+CACHE_FILES = ("*.nbc", "*.nbi", "*.stamp")
+
+
 def mirror_kernel_caches(built: Path, source: Path) -> None:
     """Every ``__pycache__`` folder of the package ``built`` that has a module folder in
     ``source``: its numba caches (``*.nbi``, ``*.nbc``) and the learner's stamp copied
@@ -80,18 +85,15 @@ def mirror_kernel_caches(built: Path, source: Path) -> None:
     (a signature compiled later, maybe from older inlined code) would otherwise pass for
     current under the copied stamp. Each file is written under a temporary name and moved
     into place (a process loading a kernel meanwhile reads the old file or the new one,
-    never half of one): data files first, then indices, the stamp last."""
+    never half of one), in the order of :data:`CACHE_FILES`."""
     for folder in built.rglob("__pycache__"):
         target = source / folder.relative_to(built)
         if not target.parent.is_dir():
             continue
         target.mkdir(exist_ok=True)
-        files = sorted([*folder.glob("*.nbc"), *folder.glob("*.nbi")],
-                       key=lambda f: f.suffix == ".nbi")
-        files += list(folder.glob("cdl_el_learner.stamp"))
+        files = [f for pattern in CACHE_FILES for f in sorted(folder.glob(pattern))]
         names = {f.name for f in files}
-        for old in [*target.glob("*.nbi"), *target.glob("*.nbc"),
-                    *target.glob("cdl_el_learner.stamp")]:
+        for old in [f for pattern in CACHE_FILES for f in target.glob(pattern)]:
             if old.name not in names:
                 old.unlink()
         for cached in files:

@@ -400,7 +400,7 @@ def rk4_weight_coefficients(h: float, lam: float) -> NDArray:
 
 
 @njit(cache=True)
-def _first_bad_agent(x, N, n, P, active, bound, own_lo, own_hi) -> int:
+def first_bad_agent(x, N, n, P, active, bound, own_lo, own_hi) -> int:
     """The first agent (1-based) whose state is non-finite or has |q|, |q'| > bound; 0 if
     none. Layer 1 (chihat, Ahat) of every agent; the arm and the weights of agents
     own_lo..own_hi-1 only, the ones this workspace integrates (another process's arms stand
@@ -452,7 +452,7 @@ def _record(fw, iw, step) -> bool:
     # The arms' signals of the agents this workspace integrates; another process's arms
     # (standing still here) are recorded by that process. Layer 1's errors of every agent.
     own_lo, own_hi = iw[I_OWN_LO], iw[I_OWN_HI]
-    bad = _first_bad_agent(x, N, n, P, active, par[P_BOUND], own_lo, own_hi)
+    bad = first_bad_agent(x, N, n, P, active, par[P_BOUND], own_lo, own_hi)
     if bad:
         iw[I_BAD_AGENT] = bad
         return False

@@ -280,23 +280,23 @@ def run_in_shares(loop: ClosedLoop, arguments: dict[str, Any], processes: int,
     its own share is done, with this process's result, its share and a ``waiting()``
     that tells whether the others are still integrating (a stop asked after that lets
     the others finish)."""
+    # A state the first record finds diverged already (the record's own check, over every
+    # agent): one process says so at t = 0, every agent's weights as given. Split, only
+    # the process owning that arm would find it, and the others would run on to their
+    # next record before they heard of it.
+    if kn.first_bad_agent(loop.x0, loop.N, loop.n, loop.P, loop.active,
+                          float(arguments["divergence_bound"]), 0, loop.N):
+        return loop.integrate(**arguments)
     # The parent takes the first share, a smallest one: it finishes first and spends the
     # wait on ``idle`` (a stop asked after that lets the others finish, a fraction of a
     # second for shares that differ by one agent).
-    # A state the first record finds diverged already (an initial q or q' beyond the bound,
-    # a non-finite number): one process says so at t = 0, every agent's weights as given.
-    # Split, only the process owning that arm would find it, and the others would run on to
-    # their next record before they heard of it.
-    size = loop.N * loop.n
-    if not (np.all(np.abs(loop.x0[: 2 * size]) <= arguments["divergence_bound"])
-            and np.all(np.isfinite(loop.x0))):
-        return loop.integrate(**arguments)
     shares = split(loop.N, processes)
     should_stop = arguments["should_stop"]
     page = _Coordination(len(shares))
     # Compile (or load) the kernels and the plant's compiled parts once, before the fork:
     # the children inherit them instead of each compiling its own.
     kn.compile_stage_kernel()
+    size = loop.N * loop.n
     loop.plant.bind(np.zeros(size), np.zeros(size), np.zeros(size))()
     records = steps_and_records(arguments["duration"], arguments["dt"],
                                 arguments["record_every"])[1]
