@@ -74,6 +74,19 @@ def saved_model_torque(path: Path, q: np.ndarray, dq: np.ndarray) -> np.ndarray:
     return S @ W
 
 
+@pytest.fixture(scope="session", autouse=True)
+def _temporary_files_in_the_session_folder(tmp_path_factory):
+    """Python's temporary files of the session under pytest's own folder: ``cdl_el.run``
+    without ``out`` writes a run directory (tens of MB) into a fresh temporary folder that is
+    the caller's to keep, and pytest prunes its folders of older sessions (/tmp does not)."""
+    import tempfile
+
+    before = tempfile.tempdir
+    tempfile.tempdir = str(tmp_path_factory.mktemp("tempfile"))
+    yield
+    tempfile.tempdir = before
+
+
 @pytest.fixture(scope="session")
 def paper_run(tmp_path_factory) -> dict:
     """The paper's full 300 s scenario, adaptive, from the bundled config."""
