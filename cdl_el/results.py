@@ -347,10 +347,15 @@ class _TrueHHelper(_ForkedWork):
 
 
 def figure_context(scn: Scenario) -> tuple[float, list[dict[str, Any]]]:
-    """The transient the figures shade and judging skips (``metrics.transient``, at most a
-    third of the run) [s], and the events with the time each took effect."""
+    """The transient [s] that judging skips, the figures shade and the summary's "after
+    the transient" figures leave out: ``metrics.transient``; for a run no longer than that
+    (not judged: a smoke test, a first look), the first third of the run. And the events
+    with the time each took effect."""
     cfg = scn.config
-    transient = min(cfg["metrics"]["transient"], cfg["simulation"]["duration"] / 3.0)
+    judging_skips, duration = cfg["metrics"]["transient"], cfg["simulation"]["duration"]
+    # One transient for the verdict and the numbers beside it: a 60 s run judged after
+    # 50 s once reported its worst error after 20 s, above the tolerance, as "completed".
+    transient = judging_skips if duration > judging_skips + 1e-9 else duration / 3.0
     return transient, [{**e, "t_applied": t}
                        for e, t in zip(scn.events, scn.event_times(), strict=True)]
 
@@ -767,9 +772,8 @@ def evaluate(scn: Scenario, res: SimulationResult, mode: str,
     # A verdict needs the transient to be over: a run shorter than metrics.transient (a
     # smoke test, a first look) is not judged.
     judged = len(res.t) > 0 and res.t[-1] > mcfg["transient"] + 1e-9
-    if status == "completed" and judged:
-        status, message = verdict(scn, res, track, res.t >= mcfg["transient"] - 1e-9, agents,
-                                  mode)
+    if status == "completed" and judged:  # then ``after`` starts at metrics.transient
+        status, message = verdict(scn, res, track, after, agents, mode)
     metrics = {
         "format_version": METRICS_FORMAT_VERSION,
         "status": status,
@@ -855,7 +859,9 @@ def verdict(scn: Scenario, res: SimulationResult, track: NDArray, after: NDArray
     elif entry["estimator_settling_time"] is None:
         cause = ("its estimator never settled on the leader (check graph.edges and "
                  "estimator.beta1/beta2)")
-    elif end_error <= tol and (burst := _burst(res.t[after], track[after, i], tol)):
+    elif end_error <= tol and (burst := _burst(res.t, track[:, i], tol,
+                                               entry["estimator_settling_time"],
+                                               float(res.t[np.argmax(after)]))):
         # Within the tolerance, then far out of it again: not a transient slow to end.
         within, when, peak = burst
         cause = (f"the error was back to {end_error:.3g} rad at the end, but after being "
@@ -881,16 +887,27 @@ def verdict(scn: Scenario, res: SimulationResult, track: NDArray, after: NDArray
         f"on joint {j + 1} '{joint}'; likely cause: {cause}")
 
 
-def _burst(t: NDArray, error: NDArray, tol: float) -> tuple[float, float, float] | None:
-    """(when ``error`` first came within ``tol`` [s], when it peaked after that [s], that
-    peak [rad]) if that later peak exceeds twice the tolerance, else None: one agent's error
-    over the judged records. A transient still dying out oscillates about the tolerance
-    (the error's norm varies over the orbit's period), but does not climb far above it."""
-    inside = np.nonzero(error <= tol)[0]
+def _burst(t: NDArray, error: NDArray, tol: float, since: float,
+           judged_from: float) -> tuple[float, float, float] | None:
+    """(when ``error`` first came within ``tol`` [s], when it peaked after that among the
+    judged records, t >= ``judged_from`` [s], that peak [rad]) if that peak exceeds twice
+    the tolerance, else None: one agent's error over all its records.
+
+    A time within the tolerance counts from ``since`` on (when the agent's estimator
+    settled: before, the arm may cross the orbit on its way to it), also inside the
+    transient: an arm that tracked from 15 s to 40 s and then rose to 3.5 tolerances at
+    50 s, where judging starts, burst (robosuite's Sawyer); judged alone, that error only
+    shrank, which reads as a slow transient. A transient still dying out oscillates about
+    the tolerance (the error's norm varies over the orbit's period), but does not climb far
+    above it."""
+    inside = np.nonzero((error <= tol) & (t >= since - 1e-9))[0]
     if not inside.size:
         return None
     first = int(inside[0])
-    k = first + int(np.argmax(error[first:]))
+    start = max(first, int(np.searchsorted(t, judged_from - 1e-9)))
+    if start >= len(t):
+        return None
+    k = start + int(np.argmax(error[start:]))
     return (float(t[first]), float(t[k]), float(error[k])) if error[k] > 2 * tol else None
 
 

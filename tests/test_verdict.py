@@ -68,8 +68,11 @@ def test_refused_step_prints_fixes_that_work(tmp_path, capsys):
 def test_a_burst_after_tracking_is_not_called_a_slow_transient():
     """One agent's error within the tolerance, then far above it, then back within it at
     the end (the bursts a 10-joint iCub chain showed): the verdict names when it was
-    within, the burst's time and peak, and does not advise running longer; an error that
-    only shrinks into the tolerance by the end is still a slow transient."""
+    within (from the estimator's settling on, also inside the transient), the burst's time
+    and peak, and does not advise running longer, also when the burst peaks where judging
+    starts and only shrinks after (robosuite's Sawyer); an error that only shrinks into the
+    tolerance by the end is still a slow transient, also when it crossed the tolerance
+    before the estimator settled."""
     import numpy as np
     from conftest import paper_scenario
 
@@ -85,9 +88,42 @@ def test_a_burst_after_tracking_is_not_called_a_slow_transient():
     track[k, 2] = 6 * tol
     status, message = verdict(scn, res, track, after, agents)
     assert status == "not_converged" and "agent 3's" in message
-    assert (f"within the tolerance at t = {res.t[np.argmax(after)]:g} s it rose again to "
+    settled = int(np.searchsorted(res.t, 0.1 - 1e-9))
+    assert (f"within the tolerance at t = {res.t[settled]:g} s it rose again to "
             f"{6 * tol:.3g} rad at t = {res.t[k]:g} s: a burst, not a slow transient") in message
     assert "run longer" not in message and "try a larger controller.K on joint" in message
+    # Within from 0.1 s, peaking where judging starts (0.2 s), only shrinking after.
+    start = int(np.argmax(after))
+    track[:, 2] = 0.2 * tol
+    track[start:, 2] = np.linspace(6 * tol, 0.5 * tol, len(res.t) - start)
+    status, message = verdict(scn, res, track, after, agents)
+    assert (f"within the tolerance at t = {res.t[settled]:g} s it rose again to "
+            f"{6 * tol:.3g} rad at t = {res.t[start]:g} s: a burst") in message
     track[:, 2] = np.linspace(6 * tol, 0.5 * tol, len(res.t))
+    track[: settled, 2] = 0.2 * tol  # within before the estimator settled: not tracking yet
     status, message = verdict(scn, res, track, after, agents)
     assert status == "not_converged" and "a slow transient; run longer" in message
+
+
+@pytest.mark.parametrize(("transient", "judged", "skipped"), [(5.0, True, 5.0),
+                                                                (20.0, False, 4.0)])
+def test_the_summary_leaves_out_the_transient_the_verdict_skips(transient, judged, skipped):
+    """A 12 s paper run: judged (longer than metrics.transient), its summary's transient and
+    every "after the transient" tracking error start at metrics.transient, where the
+    verdict starts (not at a third of the run, which would report errors the verdict never
+    saw beside its "completed"); not judged, they start at a third of the run. Each worst
+    error is recomputed from trajectory.npz."""
+    import numpy as np
+
+    import cdl_el
+
+    run = cdl_el.run(duration=12, figures=False,
+                     set={"metrics.transient": transient, "metrics.tolerance": 10.0})
+    summary = run.metrics["summary"]
+    assert summary["judged"] is judged and summary["transient"] == skipped
+    tr = run.trajectory
+    after = tr["t"] >= skipped - 1e-9
+    track = np.linalg.norm(tr["q"] - tr["q_leader"][:, None], axis=2)[after]
+    worst = [a["tracking_error_max_after_transient"] for a in run.metrics["agents"]]
+    assert worst == pytest.approx(track.max(axis=0).tolist(), rel=1e-12)
+    assert summary["tracking_error_max_after_transient"] == max(worst)
