@@ -109,7 +109,7 @@ def _worker(case: dict) -> dict:
         dt = 1e-3 if name == "paper" else 2e-3
         out, res, ev = _simulate(_paper_raw(case["duration"], dt))
         s = ev.metrics["summary"]
-        out["tracking_error_max_after_50s"] = s["tracking_error_max_after_transient"]
+        out["tracking_error_max_after_transient"] = s["tracking_error_max_after_transient"]
         out["learned_H_relative_rms_max"] = s["learned_H_relative_rms_max"]
         q_path = Path(case["q_file"])
         if name == "paper":
@@ -207,7 +207,7 @@ def table(rows: list[dict], ref_us: float | None) -> str:
             continue
         acc = []
         for key, label, fmt in (
-            ("tracking_error_max_after_50s", "max e after 50 s", ".4f"),
+            ("tracking_error_max_after_transient", "max e after the transient", ".4f"),
             ("learned_H_relative_rms_max", "learned H", ".2%"),
             ("max_abs_q_diff_vs_dt1e-3", "max dq vs dt=1e-3", ".1e"),
             ("tracking_error_max_late", "max e late", ".3f"),

@@ -37,7 +37,7 @@ from cdl_el.learner.consolidation import consolidate
 from cdl_el.learner.features import pack_z
 from cdl_el.npz import write_npz
 from cdl_el.scenario import Scenario
-from cdl_el.simulation.closed_loop import SimulationResult
+from cdl_el.simulation.closed_loop import SimulationResult, steps_and_records
 
 METRICS_FORMAT_VERSION = 1
 #: A joint is "loaded" when its torque RMS on the orbit exceeds this [N m]: the per-joint
@@ -348,14 +348,19 @@ class _TrueHHelper(_ForkedWork):
 
 def figure_context(scn: Scenario) -> tuple[float, list[dict[str, Any]]]:
     """The transient [s] that judging skips, the figures shade and the summary's "after
-    the transient" figures leave out: ``metrics.transient``; for a run no longer than that
-    (not judged: a smoke test, a first look), the first third of the run. And the events
-    with the time each took effect."""
-    cfg = scn.config
-    judging_skips, duration = cfg["metrics"]["transient"], cfg["simulation"]["duration"]
+    the transient" figures leave out: ``metrics.transient`` for a run whose last record
+    comes after it (a completed one is judged); otherwise (not judged: a smoke test, a first
+    look) the first third of the run. And the events with the time each took effect."""
+    cfg, sim = scn.config, scn.config["simulation"]
+    judging_skips = cfg["metrics"]["transient"]
+    # The last record, not the duration: the verdict needs a record after the transient,
+    # and a duration need not be a whole number of record periods.
+    _, records = steps_and_records(sim["duration"], sim["dt"], scn.record_every)
+    last_record = (records - 1) * scn.record_every * sim["dt"]
     # One transient for the verdict and the numbers beside it: a 60 s run judged after
     # 50 s once reported its worst error after 20 s, above the tolerance, as "completed".
-    transient = judging_skips if duration > judging_skips + 1e-9 else duration / 3.0
+    transient = (judging_skips if last_record > judging_skips + 1e-9
+                 else sim["duration"] / 3.0)
     return transient, [{**e, "t_applied": t}
                        for e, t in zip(scn.events, scn.event_times(), strict=True)]
 
@@ -861,7 +866,8 @@ def verdict(scn: Scenario, res: SimulationResult, track: NDArray, after: NDArray
                  "estimator.beta1/beta2)")
     elif end_error <= tol and (burst := _burst(res.t, track[:, i], tol,
                                                entry["estimator_settling_time"],
-                                               float(res.t[np.argmax(after)]))):
+                                               scn.leader.slowest_period,
+                                               int(np.argmax(after)))):
         # Within the tolerance, then far out of it again: not a transient slow to end.
         within, when, peak = burst
         cause = (f"the error was back to {end_error:.3g} rad at the end, but after being "
@@ -887,26 +893,32 @@ def verdict(scn: Scenario, res: SimulationResult, track: NDArray, after: NDArray
         f"on joint {j + 1} '{joint}'; likely cause: {cause}")
 
 
-def _burst(t: NDArray, error: NDArray, tol: float, since: float,
-           judged_from: float) -> tuple[float, float, float] | None:
-    """(when ``error`` first came within ``tol`` [s], when it peaked after that among the
-    judged records, t >= ``judged_from`` [s], that peak [rad]) if that peak exceeds twice
-    the tolerance, else None: one agent's error over all its records.
+def _burst(t: NDArray, error: NDArray, tol: float, since: float, hold: float,
+           judged_from: int) -> tuple[float, float, float] | None:
+    """(when ``error`` came within ``tol`` to stay there for ``hold`` seconds [s], when it
+    peaked after that among the judged records, from index ``judged_from`` [s], that peak
+    [rad]) if that peak exceeds twice the tolerance, else None: one agent's error over all
+    its records.
 
-    A time within the tolerance counts from ``since`` on (when the agent's estimator
-    settled: before, the arm may cross the orbit on its way to it), also inside the
-    transient: an arm that tracked from 15 s to 40 s and then rose to 3.5 tolerances at
-    50 s, where judging starts, burst (robosuite's Sawyer); judged alone, that error only
-    shrank, which reads as a slow transient. A transient still dying out oscillates about
-    the tolerance (the error's norm varies over the orbit's period), but does not climb far
-    above it."""
-    inside = np.nonzero((error <= tol) & (t >= since - 1e-9))[0]
-    if not inside.size:
+    Tracking counts from ``since`` on (when the agent's estimator settled: before, the arm
+    may cross the orbit on its way to it), also inside the transient, and only where the
+    error stayed within the tolerance for ``hold`` (the leader's slowest period; 0 for a
+    leader without one): an error passing through the tolerance (an underdamped approach,
+    whose norm dips to zero) has not tracked. An arm that tracked from 15 s to 40 s and then
+    rose to 3.5 tolerances at 50 s, where judging starts, burst (robosuite's Sawyer); judged
+    alone, that error only shrank, which reads as a slow transient. A transient still dying
+    out oscillates about the tolerance (the error's norm varies over the orbit's period),
+    but does not climb far above it."""
+    inside = (error <= tol) & (t >= since - 1e-9)
+    # Stretches of consecutive records within the tolerance: [start, end) index pairs.
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], inside.astype(np.int8), [0]])))
+    hold = hold if np.isfinite(hold) else 0.0
+    stretches = [(a, b) for a, b in zip(edges[::2], edges[1::2], strict=True)
+                 if t[b - 1] - t[a] >= hold - 1e-9]
+    if not stretches:
         return None
-    first = int(inside[0])
-    start = max(first, int(np.searchsorted(t, judged_from - 1e-9)))
-    if start >= len(t):
-        return None
+    first = int(stretches[0][0])
+    start = max(first, judged_from)
     k = start + int(np.argmax(error[start:]))
     return (float(t[first]), float(t[k]), float(error[k])) if error[k] > 2 * tol else None
 

@@ -66,61 +66,85 @@ def test_refused_step_prints_fixes_that_work(tmp_path, capsys):
 
 
 def test_a_burst_after_tracking_is_not_called_a_slow_transient():
-    """One agent's error within the tolerance, then far above it, then back within it at
-    the end (the bursts a 10-joint iCub chain showed): the verdict names when it was
-    within (from the estimator's settling on, also inside the transient), the burst's time
-    and peak, and does not advise running longer, also when the burst peaks where judging
-    starts and only shrinks after (robosuite's Sawyer); an error that only shrinks into the
-    tolerance by the end is still a slow transient, also when it crossed the tolerance
-    before the estimator settled."""
+    """One agent's error within the tolerance for a leader period, then far above it, then
+    back within it at the end (the bursts a 10-joint iCub chain showed): the verdict names
+    when it came within (from the estimator's settling on, also inside the transient), the
+    burst's time and peak, and does not advise running longer, also when the burst peaks
+    where judging starts and only shrinks after (robosuite's Sawyer). Still a slow
+    transient: an error that only shrinks into the tolerance by the end, also one that was
+    within it before the estimator settled, or passed through it for less than a period
+    (an underdamped approach), or peaked above twice the tolerance only inside the
+    transient."""
     import numpy as np
     from conftest import paper_scenario
 
     from cdl_el.results import verdict
 
-    scn = paper_scenario(1.0)
-    res = scn.closed_loop().run(1.0, 1e-3, 10)
+    scn = paper_scenario(20.0)
+    res = scn.closed_loop().run(20.0, 1e-3, 10)
     tol = scn.config["metrics"]["tolerance"]
-    after = res.t >= 0.2 - 1e-9
-    agents = [{"estimator_settling_time": 0.1, "active_neurons": 256}] * scn.N
-    track = np.full((len(res.t), scn.N), 0.2 * tol)
-    k = len(res.t) // 2
-    track[k, 2] = 6 * tol
-    status, message = verdict(scn, res, track, after, agents)
-    assert status == "not_converged" and "agent 3's" in message
-    settled = int(np.searchsorted(res.t, 0.1 - 1e-9))
-    assert (f"within the tolerance at t = {res.t[settled]:g} s it rose again to "
-            f"{6 * tol:.3g} rad at t = {res.t[k]:g} s: a burst, not a slow transient") in message
-    assert "run longer" not in message and "try a larger controller.K on joint" in message
-    # Within from 0.1 s, peaking where judging starts (0.2 s), only shrinking after.
+    t = res.t
+    after = t >= 10.0 - 1e-9
     start = int(np.argmax(after))
-    track[:, 2] = 0.2 * tol
-    track[start:, 2] = np.linspace(6 * tol, 0.5 * tol, len(res.t) - start)
-    status, message = verdict(scn, res, track, after, agents)
-    assert (f"within the tolerance at t = {res.t[settled]:g} s it rose again to "
-            f"{6 * tol:.3g} rad at t = {res.t[start]:g} s: a burst") in message
-    track[:, 2] = np.linspace(6 * tol, 0.5 * tol, len(res.t))
-    track[: settled, 2] = 0.2 * tol  # within before the estimator settled: not tracking yet
-    status, message = verdict(scn, res, track, after, agents)
-    assert status == "not_converged" and "a slow transient; run longer" in message
+    assert 6.0 < scn.leader.slowest_period < 9.0  # a stretch from 1 s to 10 s holds
+    agents = [{"estimator_settling_time": 1.0, "active_neurons": 256}] * scn.N
+    settled = int(np.searchsorted(t, 1.0 - 1e-9))
+
+    def judge(error):
+        track = np.full((len(t), scn.N), 0.2 * tol)
+        track[:, 2] = error
+        status, message = verdict(scn, res, track, after, agents)
+        assert status == "not_converged" and "agent 3's" in message
+        return message
+
+    def burst(at: int, peak: float) -> str:
+        return (f"within the tolerance at t = {t[settled]:g} s it rose again to {peak:.3g} "
+                f"rad at t = {t[at]:g} s: a burst, not a slow transient")
+
+    spike = np.full(len(t), 0.2 * tol)
+    k = int(np.searchsorted(t, 15.0))
+    spike[k] = 6 * tol
+    message = judge(spike)
+    assert burst(k, 6 * tol) in message
+    assert "run longer" not in message and "try a larger controller.K on joint" in message
+    # Within from 1 s, peaking where judging starts (10 s), only shrinking after.
+    sawyer = np.full(len(t), 0.2 * tol)
+    sawyer[start:] = np.linspace(6 * tol, 0.5 * tol, len(t) - start)
+    assert burst(start, 6 * tol) in judge(sawyer)
+    slow = "a slow transient; run longer"
+    shrinking = np.linspace(6 * tol, 0.5 * tol, len(t))
+    assert slow in judge(shrinking)
+    early = shrinking.copy()
+    early[:settled] = 0.2 * tol  # within before the estimator settled: not tracking yet
+    assert slow in judge(early)
+    passing = shrinking.copy()
+    passing[(t >= 2.0) & (t < 2.5)] = 0.2 * tol  # through the tolerance for half a second
+    assert slow in judge(passing)
+    before = np.full(len(t), 0.2 * tol)  # within, a peak inside the transient only
+    before[(t >= 8.0) & (t < 10.0)] = 6 * tol
+    before[start:] = np.linspace(1.5 * tol, 0.5 * tol, len(t) - start)
+    assert slow in judge(before)
 
 
-@pytest.mark.parametrize(("transient", "judged", "skipped"), [(5.0, True, 5.0),
-                                                                (20.0, False, 4.0)])
-def test_the_summary_leaves_out_the_transient_the_verdict_skips(transient, judged, skipped):
-    """A 12 s paper run: judged (longer than metrics.transient), its summary's transient and
-    every "after the transient" tracking error start at metrics.transient, where the
-    verdict starts (not at a third of the run, which would report errors the verdict never
-    saw beside its "completed"); not judged, they start at a third of the run. Each worst
-    error is recomputed from trajectory.npz."""
+@pytest.mark.parametrize(("duration", "transient", "judged", "skipped"), [
+    (12.0, 5.0, True, 5.0), (12.0, 20.0, False, 4.0),
+    # Its last record (12 s) is not after the transient: not judged, like a 12 s run.
+    (12.005, 12.0, False, 12.005 / 3)])
+def test_the_summary_leaves_out_the_transient_the_verdict_skips(duration, transient, judged,
+                                                                skipped):
+    """A paper run of about 12 s: judged (a record after metrics.transient), its summary's
+    transient and every "after the transient" tracking error start at metrics.transient,
+    where the verdict starts (not at a third of the run, which would report errors the
+    verdict never saw beside its "completed"); not judged, they start at a third of the
+    run. Each worst error is recomputed from trajectory.npz."""
     import numpy as np
 
     import cdl_el
 
-    run = cdl_el.run(duration=12, figures=False,
+    run = cdl_el.run(duration=duration, figures=False,
                      set={"metrics.transient": transient, "metrics.tolerance": 10.0})
     summary = run.metrics["summary"]
-    assert summary["judged"] is judged and summary["transient"] == skipped
+    assert summary["judged"] is judged and summary["transient"] == pytest.approx(skipped)
     tr = run.trajectory
     after = tr["t"] >= skipped - 1e-9
     track = np.linalg.norm(tr["q"] - tr["q_leader"][:, None], axis=2)[after]
